@@ -1,0 +1,231 @@
+//! Messages the edge (the machine) sends to operators.
+//!
+//! Positions are in the world frame (z up, metres) unless a field name says otherwise; the edge's
+//! `world_from_camera` pose of each frame travels with its detections so an operator can draw
+//! both the camera view and the 3D scene.
+
+use serde::{Deserialize, Serialize};
+
+use super::operator_to_edge::RejectReason;
+use super::rle::RleMask;
+use super::types::{BoxPx, CandidateId, OperatorId, Pose, TrackId};
+
+/// What the crane may do. The state machine that moves between modes lives in the edge
+/// (docs/safety.md); this is only its name on the wire.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Mode {
+    /// Candidates are proposed; the crane never moves on its own.
+    Manual,
+    /// The crane moves to a candidate only when the controlling operator approves it.
+    SemiAuto,
+    /// Paused by an operator: no motion until `Resume`.
+    Hold,
+    /// Emergency stop, latched until the controlling operator sends `ResetEStop`.
+    EStop,
+}
+
+/// The edge's own judgement of its health.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Health {
+    Ok,
+    /// Working, but something is off (see `EdgeStatus::issues`): e.g. low frame rate.
+    Degraded,
+    /// Not producing candidates (see `EdgeStatus::issues`): e.g. the camera is gone.
+    Fault,
+}
+
+/// A pipeline stage whose latency the edge reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Stage {
+    Capture,
+    Segment,
+    Track,
+    Grip,
+    Publish,
+}
+
+/// Latency of one stage over the last status period.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StageLatency {
+    pub stage: Stage,
+    pub median_ms: f32,
+    pub p95_ms: f32,
+}
+
+/// Heartbeat, 1 Hz.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EdgeStatus {
+    pub mode: Mode,
+    pub health: Health,
+    /// Human-readable reasons behind `health`, most important first (at most a few).
+    pub issues: Vec<String>,
+    /// Frames processed per second over the last status period.
+    pub frame_rate_hz: f32,
+    pub stage_latency: Vec<StageLatency>,
+    /// The operator that holds control, if any.
+    pub controller: Option<OperatorId>,
+    /// Frames processed since the edge started.
+    pub frames_total: u64,
+    /// Seconds since the edge started (its monotonic clock).
+    pub uptime_s: f64,
+    /// Where frames come from, e.g. `sim:sparse`, a recording path, `ros2:`.
+    pub source: String,
+}
+
+/// Shape of a log estimated from its 3D points in one frame.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LogSummary {
+    pub centroid_world_m: [f64; 3],
+    /// Unit direction of the log's long axis.
+    pub axis_world: [f32; 3],
+    /// Extent of the points along the axis, across it horizontally, and vertically (m).
+    pub extent_m: [f32; 3],
+    pub point_count: u32,
+}
+
+/// One segmented log in one frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DetectedLog {
+    pub track_id: TrackId,
+    /// Segmenter confidence, 0..=1.
+    pub score: f32,
+    pub bbox: BoxPx,
+    /// The mask inside `bbox`.
+    pub mask: RleMask,
+    /// Absent when the log had too few valid depth points.
+    pub summary: Option<LogSummary>,
+}
+
+/// Every log the edge segmented in one frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Detections {
+    pub frame_id: u64,
+    /// When the camera captured the frame (Unix time, ns, the edge's clock).
+    pub capture_time_ns: i64,
+    pub world_from_camera: Pose,
+    pub image_width: u32,
+    pub image_height: u32,
+    pub logs: Vec<DetectedLog>,
+}
+
+/// How a candidate's grip was estimated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum GripMethod {
+    /// The published method: nearest surface point to the centroid, PCA axis.
+    Paper,
+    /// Ground-filtered, whole-log model fused over time.
+    Fused,
+}
+
+/// The paper's graspable-range conditions (METHOD.md, eq. 1-11) as the edge evaluated them for
+/// its own estimate: `true` = held.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ConditionsHeld {
+    /// A, B: inside both arm circles.
+    pub arm_a: bool,
+    pub arm_b: bool,
+    /// C: within the maximum opening.
+    pub opening_c: bool,
+    /// D: below the maximum gripping height.
+    pub height_d: bool,
+    /// E: inside the polygon the arms sweep.
+    pub sweep_e: bool,
+    /// F: roll within tolerance.
+    pub roll_f: bool,
+    /// G: yaw within tolerance.
+    pub yaw_g: bool,
+}
+
+/// Whether the grapple, placed at the estimate, would close around the log.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Graspability {
+    Graspable,
+    /// Only the upper part of the log is in range.
+    OnBorder,
+    Outside,
+}
+
+/// The graspable verdict for a candidate.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GraspVerdict {
+    pub verdict: Graspability,
+    pub conditions: ConditionsHeld,
+    /// Probability of a successful grip given the estimate's uncertainty, when the method
+    /// knows its uncertainty.
+    pub probability: Option<f32>,
+}
+
+/// One-sigma uncertainty of a grip point in the log frame (m).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GripUncertainty {
+    pub radial_m: f32,
+    pub axial_m: f32,
+    pub vertical_m: f32,
+}
+
+/// A place where the grapple could grip one log (or a bundle of adjacent logs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GripCandidate {
+    pub id: CandidateId,
+    /// The log(s) gripped: one, or several for a bundle grip.
+    pub track_ids: Vec<TrackId>,
+    pub method: GripMethod,
+    /// Grip point on the log's (top) surface.
+    pub grip_surface_world_m: [f64; 3],
+    /// Grip point on the log's axis, when the method models the axis.
+    pub grip_axis_world_m: Option<[f64; 3]>,
+    /// Unit direction of the log's axis.
+    pub axis_world: [f64; 3],
+    /// Distance from the camera to the grip point (m).
+    pub range_m: f32,
+    pub grasp: GraspVerdict,
+    pub uncertainty: Option<GripUncertainty>,
+    /// How long after the envelope's send time the edge will still accept an approval, measured
+    /// on the edge's monotonic clock (the operator's clock is never trusted).
+    pub ttl_ms: u32,
+}
+
+/// The candidates of one frame and the one the edge proposes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GripCandidates {
+    pub frame_id: u64,
+    pub capture_time_ns: i64,
+    pub candidates: Vec<GripCandidate>,
+    /// The candidate the edge would grip; one of `candidates`, or none.
+    pub proposed: Option<CandidateId>,
+}
+
+/// Something that happened on the edge, worth a line in every operator's log.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum EdgeEvent {
+    GripStarted {
+        candidate: CandidateId,
+        track_ids: Vec<TrackId>,
+        by: OperatorId,
+    },
+    GripDone {
+        candidate: CandidateId,
+        logs_lifted: u32,
+    },
+    GripFailed {
+        candidate: CandidateId,
+        reason: String,
+    },
+    LogLoaded {
+        track_id: TrackId,
+    },
+    CommandRejected {
+        operator: OperatorId,
+        /// The command's name (`Approve`, `Hold`, ...).
+        command: String,
+        reason: RejectReason,
+    },
+    ModeChanged {
+        from: Mode,
+        to: Mode,
+        by: Option<OperatorId>,
+    },
+    ControlChanged {
+        holder: Option<OperatorId>,
+    },
+}

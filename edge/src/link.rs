@@ -1,0 +1,98 @@
+//! The edge's side of Zenoh: one publisher per channel, the liveliness token, and the protocol
+//! sender that stamps every message. The pipeline never sees this module; `run` hands it
+//! finished messages.
+
+use anyhow::Context as _;
+use loggrip_common::protocol::edge_to_operator::{
+    Detections, EdgeEvent, EdgeStatus, GripCandidates,
+};
+use loggrip_common::protocol::keys::{Channel, MachineKeys};
+use loggrip_common::protocol::{Sender, SessionEpoch, WireMessage, unix_now_ns};
+
+/// What the edge publishes on, for one machine.
+pub struct EdgeLink {
+    keys: MachineKeys,
+    sender: Sender,
+    status: zenoh::pubsub::Publisher<'static>,
+    detections: zenoh::pubsub::Publisher<'static>,
+    candidates: zenoh::pubsub::Publisher<'static>,
+    events: zenoh::pubsub::Publisher<'static>,
+    _alive: zenoh::liveliness::LivelinessToken,
+    /// Bytes handed to zenoh, for the bandwidth figure in the status.
+    pub bytes_sent: u64,
+}
+
+impl EdgeLink {
+    /// Declares the machine's publishers and its liveliness token on `session`.
+    pub async fn declare(
+        session: &zenoh::Session,
+        keys: MachineKeys,
+        epoch: SessionEpoch,
+    ) -> anyhow::Result<Self> {
+        let sender = Sender::new(keys.site.clone(), keys.machine.clone(), epoch);
+        let publisher =
+            |channel| loggrip_net::declare_publisher(session, keys.key(channel), channel);
+        let status = publisher(Channel::Status).await?;
+        let detections = publisher(Channel::Detections).await?;
+        let candidates = publisher(Channel::Candidates).await?;
+        let events = publisher(Channel::Events).await?;
+        let alive_key = keys.key(Channel::Alive);
+        let alive = session
+            .liveliness()
+            .declare_token(alive_key.clone())
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| format!("declaring the liveliness token {alive_key}"))?;
+        Ok(Self {
+            keys,
+            sender,
+            status,
+            detections,
+            candidates,
+            events,
+            _alive: alive,
+            bytes_sent: 0,
+        })
+    }
+
+    pub fn keys(&self) -> &MachineKeys {
+        &self.keys
+    }
+
+    pub fn epoch(&self) -> SessionEpoch {
+        self.sender.epoch()
+    }
+
+    async fn put<M: WireMessage>(&mut self, channel: Channel, body: M) -> anyhow::Result<()> {
+        let bytes = self.sender.encode(body, unix_now_ns())?;
+        self.bytes_sent += bytes.len() as u64;
+        let publisher = match channel {
+            Channel::Status => &self.status,
+            Channel::Detections => &self.detections,
+            Channel::Candidates => &self.candidates,
+            Channel::Events => &self.events,
+            other => anyhow::bail!("the edge does not publish envelopes on {other:?}"),
+        };
+        publisher
+            .put(bytes)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| format!("publishing on {}", self.keys.key(channel)))
+    }
+
+    pub async fn status(&mut self, s: EdgeStatus) -> anyhow::Result<()> {
+        self.put(Channel::Status, s).await
+    }
+
+    pub async fn detections(&mut self, d: Detections) -> anyhow::Result<()> {
+        self.put(Channel::Detections, d).await
+    }
+
+    pub async fn candidates(&mut self, c: GripCandidates) -> anyhow::Result<()> {
+        self.put(Channel::Candidates, c).await
+    }
+
+    pub async fn event(&mut self, e: EdgeEvent) -> anyhow::Result<()> {
+        self.put(Channel::Events, e).await
+    }
+}

@@ -1,0 +1,18 @@
+//! loggrip-operator: the remote station.
+//!
+//! Subscription -> fleet state -> views (Rerun, web, metrics) and commands out. Today: [`watch`],
+//! which subscribes to a site and prints what every machine sends.
+//! The operator never imports the edge: all it knows of it is `loggrip_common::protocol`.
+
+pub mod watch;
+
+/// Logs to stderr; `RUST_LOG` overrides the default `info` (zenoh's own chatter at `warn`).
+pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
+    });
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}

@@ -1,0 +1,43 @@
+//! `loggrip-operator`: the remote station. See `loggrip-operator --help`.
+
+use std::process::ExitCode;
+
+use clap::Parser as _;
+
+/// loggrip operator: watches machines over Zenoh, shows their logs and grip candidates, and
+/// sends the operator's decisions back.
+#[derive(Debug, clap::Parser)]
+#[command(name = "loggrip-operator", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Print one line per message from every machine of a site (or of all sites).
+    Watch(loggrip_operator::watch::WatchArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    loggrip_operator::init_logging();
+    match run(cli) {
+        Ok(code) => code,
+        Err(err) => {
+            eprintln!("loggrip-operator: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("loggrip-operator")
+        .build()?;
+    match cli.command {
+        Command::Watch(args) => runtime.block_on(loggrip_operator::watch::watch(args))?,
+    }
+    Ok(ExitCode::SUCCESS)
+}
