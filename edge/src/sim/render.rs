@@ -1,0 +1,774 @@
+//! The renderer: one primary ray per pixel against the ground, the logs and the trees, shaded
+//! with sun + sky light, sun shadows from a shadow map, procedural bark / wood / ground
+//! textures; writes RGB, true depth, the instance mask and a stereo matchability map.
+//!
+//! Speed comes from: rays whose camera-frame z is 1 (so the hit distance *is* the depth), a
+//! screen-space bounding rectangle per object (only pixels inside it test that object), an
+//! analytic ray / truncated-cone test, an orthographic sun shadow map built once per world
+//! (a lookup per pixel instead of shadow rays), precomputed noise tables, a gamma table, and
+//! row bands rendered on a few named threads.
+
+use nalgebra::{Isometry3, Point3, Vector3};
+
+use super::geometry::{ConeSurface, TruncatedCone, derive_seed, mix64};
+use super::parallel::run_jobs;
+use super::scenario::Surface;
+use super::texture::{Textures, hash_unit};
+use super::world::World;
+use crate::frame::CameraIntrinsics;
+
+/// Rays are traced up to this depth (m); beyond is sky / haze.
+const FAR_M: f64 = 400.0;
+const NEAR_M: f64 = 0.05;
+const BAND_ROWS: usize = 8;
+const SHADOW_TEXEL_M: f64 = 0.04;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum PrimKind {
+    /// Index into `World::logs`.
+    Log(usize),
+    Trunk,
+    Crown,
+}
+
+#[derive(Clone, Debug)]
+struct Prim {
+    cone: TruncatedCone,
+    kind: PrimKind,
+}
+
+/// An orthographic depth map seen from the sun: for each texel the highest occluder along
+/// the sun direction.
+#[derive(Clone, Debug)]
+struct ShadowMap {
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+    towards_sun: Vector3<f64>,
+    min: [f64; 2],
+    texel_m: f64,
+    w: usize,
+    h: usize,
+    /// Highest occluder coordinate along `towards_sun`; `-inf` where nothing casts a shadow.
+    occluder: Vec<f32>,
+}
+
+impl ShadowMap {
+    fn build(prims: &[Prim], towards_sun: Vector3<f64>) -> Self {
+        let s = towards_sun.normalize();
+        let helper = if s.z.abs() < 0.95 {
+            Vector3::z()
+        } else {
+            Vector3::x()
+        };
+        let e1 = s.cross(&helper).normalize();
+        let e2 = s.cross(&e1);
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        let mut s_max = f64::NEG_INFINITY;
+        let boxes: Vec<[Point3<f64>; 8]> = prims.iter().map(|p| p.cone.box_corners()).collect();
+        for corners in &boxes {
+            for c in corners {
+                let (a, b) = (c.coords.dot(&e1), c.coords.dot(&e2));
+                lo = [lo[0].min(a), lo[1].min(b)];
+                hi = [hi[0].max(a), hi[1].max(b)];
+                s_max = s_max.max(c.coords.dot(&s));
+            }
+        }
+        if prims.is_empty() {
+            return Self {
+                e1,
+                e2,
+                towards_sun: s,
+                min: [0.0, 0.0],
+                texel_m: 1.0,
+                w: 0,
+                h: 0,
+                occluder: Vec::new(),
+            };
+        }
+        let mut texel_m = SHADOW_TEXEL_M;
+        while ((hi[0] - lo[0]) / texel_m).max((hi[1] - lo[1]) / texel_m) > 4096.0 {
+            texel_m *= 1.5;
+        }
+        let w = ((hi[0] - lo[0]) / texel_m).ceil() as usize + 1;
+        let h = ((hi[1] - lo[1]) / texel_m).ceil() as usize + 1;
+        let mut occluder = vec![f32::NEG_INFINITY; w * h];
+        let top = s_max + 1.0;
+        let dir = -s;
+        for (prim, corners) in prims.iter().zip(&boxes) {
+            let (mut plo, mut phi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+            for c in corners {
+                let (a, b) = (c.coords.dot(&e1), c.coords.dot(&e2));
+                plo = [plo[0].min(a), plo[1].min(b)];
+                phi = [phi[0].max(a), phi[1].max(b)];
+            }
+            let x0 = ((plo[0] - lo[0]) / texel_m).floor().max(0.0) as usize;
+            let x1 = (((phi[0] - lo[0]) / texel_m).ceil() as usize).min(w - 1);
+            let y0 = ((plo[1] - lo[1]) / texel_m).floor().max(0.0) as usize;
+            let y1 = (((phi[1] - lo[1]) / texel_m).ceil() as usize).min(h - 1);
+            for y in y0..=y1 {
+                let b = lo[1] + y as f64 * texel_m;
+                for x in x0..=x1 {
+                    let a = lo[0] + x as f64 * texel_m;
+                    let origin = Point3::from(e1 * a + e2 * b + s * top);
+                    if let Some((t, _)) = prim.cone.intersect(&origin, &dir, 0.0, f64::INFINITY) {
+                        let o = &mut occluder[y * w + x];
+                        *o = o.max((top - t) as f32);
+                    }
+                }
+            }
+        }
+        Self {
+            e1,
+            e2,
+            towards_sun: s,
+            min: lo,
+            texel_m,
+            w,
+            h,
+            occluder,
+        }
+    }
+
+    /// Fraction (0..=1) of sun light reaching `p` (2x2 percentage-closer filtering).
+    #[inline]
+    fn light(&self, p: &Point3<f64>) -> f32 {
+        if self.w < 2 || self.h < 2 {
+            return 1.0;
+        }
+        let x = (p.coords.dot(&self.e1) - self.min[0]) / self.texel_m;
+        let y = (p.coords.dot(&self.e2) - self.min[1]) / self.texel_m;
+        if x < 0.0 || y < 0.0 || x >= (self.w - 1) as f64 || y >= (self.h - 1) as f64 {
+            return 1.0;
+        }
+        let (ix, iy) = (x as usize, y as usize);
+        let (tx, ty) = ((x - ix as f64) as f32, (y - iy as f64) as f32);
+        let own = (p.coords.dot(&self.towards_sun) + 0.04) as f32;
+        let i = iy * self.w + ix;
+        let lit = |j: usize| if self.occluder[j] > own { 0.0f32 } else { 1.0 };
+        let top = lit(i) + (lit(i + 1) - lit(i)) * tx;
+        let bottom = lit(i + self.w) + (lit(i + self.w + 1) - lit(i + self.w)) * tx;
+        top + (bottom - top) * ty
+    }
+}
+
+/// The renderable form of a world (objects + shadow map); rebuild when `World::version` moves.
+#[derive(Clone, Debug)]
+pub struct Scene {
+    prims: Vec<Prim>,
+    shadow: ShadowMap,
+    /// The world version this scene was built from.
+    pub version: u64,
+}
+
+impl Scene {
+    pub fn new(world: &World) -> Self {
+        let mut prims = Vec::with_capacity(world.logs.len() + 2 * world.trees.len());
+        for (i, log) in world.logs.iter().enumerate() {
+            prims.push(Prim {
+                cone: log.cone,
+                kind: PrimKind::Log(i),
+            });
+        }
+        for tree in &world.trees {
+            prims.push(Prim {
+                cone: tree.trunk,
+                kind: PrimKind::Trunk,
+            });
+            prims.push(Prim {
+                cone: tree.crown,
+                kind: PrimKind::Crown,
+            });
+        }
+        let shadow = ShadowMap::build(&prims, world.sun.towards_sun);
+        Self {
+            prims,
+            shadow,
+            version: world.version,
+        }
+    }
+}
+
+/// The renderer's outputs for one frame (buffers reused between frames).
+#[derive(Clone, Debug, Default)]
+pub struct RenderBuffers {
+    /// 8-bit sRGB, `w * h * 3`.
+    pub rgb: Vec<u8>,
+    /// True depth along the optical axis (m), `0` = sky.
+    pub depth_true_m: Vec<f32>,
+    /// Log id per pixel, `0` = not a log.
+    pub mask: Vec<u16>,
+    /// How well stereo matching works here: texture contrast times light, 0..=255.
+    pub matchability: Vec<u8>,
+}
+
+impl RenderBuffers {
+    fn resize(&mut self, n: usize) {
+        self.rgb.resize(n * 3, 0);
+        self.depth_true_m.resize(n, 0.0);
+        self.mask.resize(n, 0);
+        self.matchability.resize(n, 0);
+    }
+}
+
+/// Linear -> 8-bit sRGB through a 4096-entry table.
+struct Gamma {
+    table: Vec<u8>,
+}
+
+impl Gamma {
+    fn new() -> Self {
+        let table = (0..4096)
+            .map(|i| {
+                let x = f64::from(i) / 4095.0;
+                let s = if x <= 0.003_130_8 {
+                    12.92 * x
+                } else {
+                    1.055 * x.powf(1.0 / 2.4) - 0.055
+                };
+                (s * 255.0).round().clamp(0.0, 255.0) as u8
+            })
+            .collect();
+        Self { table }
+    }
+
+    #[inline]
+    fn encode(&self, linear: f32) -> u8 {
+        self.table[(linear.clamp(0.0, 1.0) * 4095.0) as usize]
+    }
+}
+
+/// The frame renderer (textures + tables; cheap to share).
+pub struct Renderer {
+    textures: Textures,
+    gamma: Gamma,
+    /// Worker threads per frame (results do not depend on it).
+    pub threads: usize,
+}
+
+const SUN_RGB: [f32; 3] = [1.0, 0.93, 0.80];
+const SKY_LIGHT_RGB: [f32; 3] = [0.30, 0.36, 0.46];
+const HAZE_RGB: [f32; 3] = [0.62, 0.68, 0.76];
+
+/// Shading result for one pixel.
+struct Shade {
+    rgb: [f32; 3],
+    matchability: f32,
+}
+
+impl Renderer {
+    pub fn new(textures: Textures, threads: usize) -> Self {
+        Self {
+            textures,
+            gamma: Gamma::new(),
+            threads: threads.max(1),
+        }
+    }
+
+    pub fn textures(&self) -> &Textures {
+        &self.textures
+    }
+
+    /// Renders one frame seen from `world_from_camera`.
+    pub fn render(
+        &self,
+        world: &World,
+        scene: &Scene,
+        intrinsics: &CameraIntrinsics,
+        world_from_camera: &Isometry3<f64>,
+        frame_seed: u64,
+        out: &mut RenderBuffers,
+    ) {
+        let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
+        out.resize(w * h);
+        if w == 0 || h == 0 {
+            return;
+        }
+        let camera_from_world = world_from_camera.inverse();
+        let rects: Vec<Option<[usize; 4]>> = scene
+            .prims
+            .iter()
+            .map(|p| screen_rect(&p.cone, &camera_from_world, intrinsics))
+            .collect();
+        let exposure = 1.25 * (1.0 + 0.08 * (hash_unit(mix64(frame_seed ^ 0xE7)) - 0.5));
+        let ctx = FrameCtx {
+            world,
+            scene,
+            intrinsics,
+            world_from_camera,
+            rects: &rects,
+            frame_seed,
+            exposure,
+        };
+        let band = BAND_ROWS * w;
+        let jobs: Vec<_> = out
+            .rgb
+            .chunks_mut(band * 3)
+            .zip(out.depth_true_m.chunks_mut(band))
+            .zip(out.mask.chunks_mut(band))
+            .zip(out.matchability.chunks_mut(band))
+            .enumerate()
+            .map(|(i, (((rgb, depth), mask), matchability))| BandJob {
+                band: i,
+                rgb,
+                depth,
+                mask,
+                matchability,
+            })
+            .collect();
+        run_jobs(jobs, self.threads, |mut job| self.render_band(&ctx, &mut job));
+    }
+
+    fn render_band(&self, ctx: &FrameCtx<'_>, job: &mut BandJob<'_>) {
+        let k = ctx.intrinsics;
+        let w = k.width as usize;
+        let v0 = job.band * BAND_ROWS;
+        let rows = job.depth.len() / w;
+        let rot = ctx.world_from_camera.rotation;
+        let origin = Point3::from(ctx.world_from_camera.translation.vector);
+        let du = rot * Vector3::new(1.0 / k.fx, 0.0, 0.0);
+        // Objects whose rectangle meets this band.
+        let band_prims: Vec<(usize, [usize; 4])> = ctx
+            .rects
+            .iter()
+            .enumerate()
+            .filter_map(|(i, r)| r.map(|r| (i, r)))
+            .filter(|(_, r)| r[3] >= v0 && r[1] < v0 + rows)
+            .collect();
+        let mut t_best = vec![0.0f64; w];
+        let mut hit = vec![HIT_SKY; w];
+        let mut surface = vec![ConeSurface::Side; w];
+        for r in 0..rows {
+            let v = v0 + r;
+            let row_dir0 = rot * Vector3::new(-k.cx / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
+            for u in 0..w {
+                let d = row_dir0 + du * u as f64;
+                if let Some(t) = ctx.world.ground.intersect(&origin, &d, FAR_M) {
+                    t_best[u] = t;
+                    hit[u] = HIT_GROUND;
+                } else {
+                    t_best[u] = FAR_M;
+                    hit[u] = HIT_SKY;
+                }
+            }
+            for &(pi, rect) in &band_prims {
+                if v < rect[1] || v > rect[3] {
+                    continue;
+                }
+                let cone = &ctx.scene.prims[pi].cone;
+                for u in rect[0]..=rect[2] {
+                    let d = row_dir0 + du * u as f64;
+                    if let Some((t, s)) = cone.intersect(&origin, &d, NEAR_M, t_best[u]) {
+                        t_best[u] = t;
+                        hit[u] = pi as u32;
+                        surface[u] = s;
+                    }
+                }
+            }
+            let row_off = r * w;
+            for u in 0..w {
+                let d = row_dir0 + du * u as f64;
+                let i = row_off + u;
+                let (shade, depth, id) = if hit[u] == HIT_SKY {
+                    (self.sky(ctx, &d), 0.0, 0)
+                } else {
+                    let p = origin + d * t_best[u];
+                    let (mut shade, id) = if hit[u] == HIT_GROUND {
+                        (self.ground(ctx, &p), 0)
+                    } else {
+                        let prim = &ctx.scene.prims[hit[u] as usize];
+                        self.object(ctx, prim, &p, surface[u])
+                    };
+                    // Aerial perspective.
+                    let dist = t_best[u] * d.norm();
+                    let haze = (1.0 - (-dist / 220.0).exp()) as f32;
+                    for (c, hz) in shade.rgb.iter_mut().zip(HAZE_RGB) {
+                        *c += (hz - *c) * haze;
+                    }
+                    shade.matchability *= 1.0 - haze;
+                    (shade, t_best[u] as f32, id)
+                };
+                job.depth[i] = depth;
+                job.mask[i] = id;
+                job.matchability[i] = (shade.matchability.clamp(0.0, 1.0) * 255.0) as u8;
+                // Exposure, filmic roll-off, vignetting, sensor noise, gamma.
+                let (nu, nv) = (
+                    (u as f64 - k.cx) / k.cx.max(1.0),
+                    (v as f64 - k.cy) / k.cy.max(1.0),
+                );
+                let vignette = (1.0 - 0.18 * (nu * nu + nv * nv)) as f32;
+                let hsh = mix64(ctx.frame_seed ^ ((v * w + u) as u64).wrapping_mul(0x9E37_79B9));
+                for c in 0..3 {
+                    let x = shade.rgb[c] * ctx.exposure * vignette;
+                    let toned = 1.0 - (-x).exp();
+                    let noise = (((hsh >> (c * 16)) & 0xFFFF) as f32 / 65535.0 - 0.5) * 0.025;
+                    job.rgb[i * 3 + c] = self.gamma.encode(toned + noise);
+                }
+            }
+        }
+    }
+
+    fn sky(&self, ctx: &FrameCtx<'_>, d: &Vector3<f64>) -> Shade {
+        let n = d.normalize();
+        let e = n.z.max(0.0);
+        let t = e.sqrt() as f32;
+        let horizon = [0.80f32, 0.85, 0.92];
+        let zenith = [0.25f32, 0.42, 0.80];
+        let mut rgb = [0.0f32; 3];
+        for c in 0..3 {
+            rgb[c] = horizon[c] + (zenith[c] - horizon[c]) * t;
+        }
+        // Clouds on a plane above.
+        if n.z > 0.02 {
+            let s = 60.0 / (n.z + 0.1);
+            let cloud = self.textures.patches.sample(n.x * s, n.y * s);
+            let c = ((cloud - 0.55) * 3.0).clamp(0.0, 1.0);
+            for v in &mut rgb {
+                *v += (0.95 - *v) * c;
+            }
+        }
+        // Sun glow.
+        let glow = n.dot(&ctx.world.sun.towards_sun).max(0.0).powi(64) as f32;
+        for v in &mut rgb {
+            *v = (*v + glow) * 1.1;
+        }
+        Shade {
+            rgb,
+            matchability: 0.0,
+        }
+    }
+
+    fn light(
+        ctx: &FrameCtx<'_>,
+        p: &Point3<f64>,
+        n: &Vector3<f64>,
+        albedo: [f32; 3],
+    ) -> ([f32; 3], f32) {
+        let sun = &ctx.world.sun;
+        let cos = n.dot(&sun.towards_sun).max(0.0) as f32;
+        let lit = if cos > 0.0 {
+            ctx.scene.shadow.light(&(p + n * 0.03))
+        } else {
+            0.0
+        };
+        let direct = cos * lit * sun.strength as f32;
+        let sky = 0.55 + 0.45 * n.z as f32;
+        let mut rgb = [0.0f32; 3];
+        for c in 0..3 {
+            rgb[c] = albedo[c] * (SUN_RGB[c] * direct + SKY_LIGHT_RGB[c] * sky * 1.6);
+        }
+        // Stereo matching works worse in the dark (noise swamps the texture).
+        let brightness = (direct + 0.6 * sky).min(1.5) / 1.5;
+        (rgb, 0.35 + 0.65 * brightness)
+    }
+
+    fn ground(&self, ctx: &FrameCtx<'_>, p: &Point3<f64>) -> Shade {
+        let tex = &self.textures;
+        let (x, y) = (p.x, p.y);
+        let patch = tex.patches.sample(x * 42.0, y * 42.0);
+        let grain = tex.grain.sample_nearest(x * 300.0, y * 300.0);
+        let on_road = ctx.world.road.as_ref().is_some_and(|r| {
+            r.edge_distance_m(x, y) + f64::from(patch - 0.5) * 0.7 < 0.0
+        });
+        let (albedo, texture) = if on_road {
+            let fine = tex.grain.sample(x * 90.0, y * 90.0);
+            let g = 0.62 + 0.55 * grain * fine.mul_add(0.6, 0.4);
+            let tone = 0.85 + 0.3 * patch;
+            ([0.40 * g * tone, 0.38 * g * tone, 0.345 * g * tone], 0.95)
+        } else {
+            match ctx.world.surface {
+                Surface::Soil => {
+                    let g = 0.75 + 0.5 * grain;
+                    let tone = 0.65 + 0.7 * patch;
+                    let grass = ((patch - 0.62) * 5.0).clamp(0.0, 1.0);
+                    let soil = [0.25 * tone, 0.20 * tone, 0.15 * tone];
+                    let green = [0.13, 0.19, 0.07];
+                    (
+                        [
+                            g * (soil[0] + (green[0] - soil[0]) * grass),
+                            g * (soil[1] + (green[1] - soil[1]) * grass),
+                            g * (soil[2] + (green[2] - soil[2]) * grass),
+                        ],
+                        0.55,
+                    )
+                }
+                Surface::Forest => {
+                    let g = 0.45 + 1.0 * grain;
+                    let moss_patch = tex.patches.sample(x * 17.0 + 200.0, y * 17.0);
+                    let moss = ((moss_patch - 0.58) * 4.0).clamp(0.0, 1.0);
+                    let tone = 0.7 + 0.6 * patch;
+                    let litter = [0.24 * tone, 0.16 * tone, 0.095 * tone];
+                    let green = [0.12, 0.19, 0.06];
+                    (
+                        [
+                            g * (litter[0] + (green[0] - litter[0]) * moss),
+                            g * (litter[1] + (green[1] - litter[1]) * moss),
+                            g * (litter[2] + (green[2] - litter[2]) * moss),
+                        ],
+                        0.8,
+                    )
+                }
+            }
+        };
+        let n = ctx.world.ground.normal(x, y);
+        let (rgb, light) = Self::light(ctx, p, &n, albedo);
+        Shade {
+            rgb,
+            matchability: texture * light,
+        }
+    }
+
+    fn object(
+        &self,
+        ctx: &FrameCtx<'_>,
+        prim: &Prim,
+        p: &Point3<f64>,
+        surface: ConeSurface,
+    ) -> (Shade, u16) {
+        let tex = &self.textures;
+        let cone = &prim.cone;
+        let n = cone.normal_at(p, surface);
+        let w = p - cone.a;
+        let h = w.dot(&cone.axis);
+        let (albedo, texture, id) = match prim.kind {
+            PrimKind::Log(i) => {
+                let log = &ctx.world.logs[i];
+                let off = log.texture_offset;
+                match surface {
+                    ConeSurface::Side => {
+                        let q = w - cone.axis * h;
+                        let theta = q.dot(&cone.across2).atan2(q.dot(&cone.across1));
+                        let around = theta * (512.0 / std::f64::consts::TAU);
+                        let fibre = tex.grain.sample(around, h * 40.0 + off);
+                        let patch = tex.patches.sample(around * 0.25 + off, h * 12.0);
+                        let g = 0.4 + 0.95 * fibre;
+                        let tone = 0.8 + 0.4 * patch;
+                        // Bark knocked off here and there shows light wood.
+                        let bare = ((patch - 0.82) * 12.0).clamp(0.0, 1.0);
+                        let b = log.bark_rgb;
+                        let wood = [0.50, 0.37, 0.25];
+                        let mut a = [0.0f32; 3];
+                        for c in 0..3 {
+                            a[c] = (b[c] * g * tone) + (wood[c] * (0.85 + 0.3 * fibre) - b[c] * g * tone) * bare;
+                        }
+                        (a, 0.85, log.truth.id)
+                    }
+                    ConeSurface::CapA | ConeSurface::CapB => {
+                        let (centre_h, r_cap) = if surface == ConeSurface::CapA {
+                            (0.0, cone.radius_a_m)
+                        } else {
+                            (cone.length_m, cone.radius_b_m)
+                        };
+                        let q = w - cone.axis * centre_h;
+                        let rho = q.norm();
+                        let rel = (rho / r_cap.max(1e-6)) as f32;
+                        let wobble = tex.patches.sample(
+                            q.dot(&cone.across1) * 300.0 + off,
+                            q.dot(&cone.across2) * 300.0,
+                        );
+                        let ring = 0.5 + 0.5 * ((rho * 160.0 * std::f64::consts::TAU) as f32 + wobble * 6.0).sin();
+                        let e = log.end_rgb;
+                        let heart = if rel < 0.6 { [1.0, 0.72, 0.62] } else { [1.0, 1.0, 1.0] };
+                        let mut a = [0.0f32; 3];
+                        for c in 0..3 {
+                            a[c] = e[c] * heart[c] * (0.82 + 0.18 * ring) * (0.9 + 0.2 * wobble);
+                        }
+                        if rel > 0.93 {
+                            a = log.bark_rgb;
+                        }
+                        (a, 0.3, log.truth.id)
+                    }
+                }
+            }
+            PrimKind::Trunk => {
+                let q = w - cone.axis * h;
+                let theta = q.dot(&cone.across2).atan2(q.dot(&cone.across1));
+                let around = theta * (512.0 / std::f64::consts::TAU);
+                let g = 0.45 + 0.9 * tex.grain.sample(around, h * 30.0 + p.x * 7.0);
+                ([0.21 * g, 0.165 * g, 0.13 * g], 0.8, 0)
+            }
+            PrimKind::Crown => {
+                let g = 0.35 + 1.0 * tex.grain.sample(p.x * 60.0 + p.z * 20.0, p.y * 60.0 + p.z * 20.0);
+                let tone = 0.7 + 0.6 * tex.patches.sample(p.x * 20.0, p.y * 20.0 + p.z * 9.0);
+                ([0.055 * g * tone, 0.10 * g * tone, 0.045 * g * tone], 0.5, 0)
+            }
+        };
+        let (rgb, light) = Self::light(ctx, p, &n, albedo);
+        (
+            Shade {
+                rgb,
+                matchability: texture * light,
+            },
+            id,
+        )
+    }
+}
+
+const HIT_SKY: u32 = u32::MAX;
+const HIT_GROUND: u32 = u32::MAX - 1;
+
+struct FrameCtx<'a> {
+    world: &'a World,
+    scene: &'a Scene,
+    intrinsics: &'a CameraIntrinsics,
+    world_from_camera: &'a Isometry3<f64>,
+    rects: &'a [Option<[usize; 4]>],
+    frame_seed: u64,
+    exposure: f32,
+}
+
+struct BandJob<'a> {
+    band: usize,
+    rgb: &'a mut [u8],
+    depth: &'a mut [f32],
+    mask: &'a mut [u16],
+    matchability: &'a mut [u8],
+}
+
+/// The pixel rectangle `[u0, v0, u1, v1]` (inclusive) that can contain `cone`, or `None` when
+/// it is behind the camera or off screen.
+fn screen_rect(
+    cone: &TruncatedCone,
+    camera_from_world: &Isometry3<f64>,
+    k: &CameraIntrinsics,
+) -> Option<[usize; 4]> {
+    let (w, h) = (f64::from(k.width), f64::from(k.height));
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    let mut behind = 0;
+    for c in cone.box_corners() {
+        let pc = camera_from_world * c;
+        if pc.z < NEAR_M {
+            behind += 1;
+            continue;
+        }
+        let (u, v) = (k.fx * pc.x / pc.z + k.cx, k.fy * pc.y / pc.z + k.cy);
+        lo = [lo[0].min(u), lo[1].min(v)];
+        hi = [hi[0].max(u), hi[1].max(v)];
+    }
+    if behind == 8 {
+        return None;
+    }
+    if behind > 0 {
+        // Straddles the camera plane: be conservative.
+        return Some([0, 0, k.width as usize - 1, k.height as usize - 1]);
+    }
+    if hi[0] < 0.0 || hi[1] < 0.0 || lo[0] > w - 1.0 || lo[1] > h - 1.0 {
+        return None;
+    }
+    let u0 = (lo[0] - 1.0).floor().max(0.0) as usize;
+    let v0 = (lo[1] - 1.0).floor().max(0.0) as usize;
+    let u1 = ((hi[0] + 1.0).ceil().min(w - 1.0)) as usize;
+    let v1 = ((hi[1] + 1.0).ceil().min(h - 1.0)) as usize;
+    Some([u0, v0, u1, v1])
+}
+
+/// A per-frame seed.
+pub fn frame_seed(seed: u64, frame: u64) -> u64 {
+    derive_seed(seed, &[0xF4A3, frame])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::scenario::{self, LogLayout, LogSpec, Scenario};
+    use crate::sim::trajectory::RoutePath;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    fn intr() -> CameraIntrinsics {
+        CameraIntrinsics {
+            width: 320,
+            height: 180,
+            fx: 132.5,
+            fy: 132.5,
+            cx: 160.0,
+            cy: 90.0,
+        }
+    }
+
+    /// A camera at (0, -4, 1.5) looking along +y, level.
+    fn camera() -> Isometry3<f64> {
+        let r = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0);
+        Isometry3::from_parts(
+            Translation3::new(0.0, -4.0, 1.5),
+            UnitQuaternion::from_matrix(&r),
+        )
+    }
+
+    fn one_log_world() -> World {
+        let mut s: Scenario = scenario::sparse();
+        s.logs = LogLayout::Explicit {
+            logs: vec![LogSpec {
+                small_end: [-2.0, 0.0, 0.15],
+                large_end: [2.0, 0.0, 0.2],
+                small_diameter_m: 0.3,
+                large_diameter_m: 0.4,
+            }],
+        };
+        s.trees.count = 0;
+        s.road = None;
+        s.ground.amplitude_m = 0.0;
+        World::build(&s, &RoutePath::new(&s.route), 1)
+    }
+
+    #[test]
+    fn depth_and_mask_agree_with_the_geometry() {
+        let world = one_log_world();
+        let scene = Scene::new(&world);
+        let r = Renderer::new(Textures::new(1), 2);
+        let k = intr();
+        let mut out = RenderBuffers::default();
+        r.render(&world, &scene, &k, &camera(), 1, &mut out);
+        let w = k.width as usize;
+        // The optical axis (pixel (160, 90)) points at the log's centre (y = 0, z = 1.5)?
+        // No: horizontal at 1.5 m passes above the log; the log lies below the centre row.
+        let mut log_pixels = 0;
+        for (i, &id) in out.mask.iter().enumerate() {
+            if id == 1 {
+                log_pixels += 1;
+                let z = out.depth_true_m[i];
+                assert!((3.7..4.3).contains(&z), "log depth {z}");
+            }
+        }
+        assert!(log_pixels > 200, "{log_pixels}");
+        // Ground below the log: depth from the flat-ground formula z = 1.5 / tan(angle).
+        let v = 170usize;
+        let u = 40usize;
+        let z = f64::from(out.depth_true_m[v * w + u]);
+        let expected = 1.5 * k.fy / (v as f64 - k.cy);
+        assert!((z - expected).abs() < 1e-3, "{z} vs {expected}");
+        // Sky above the horizon.
+        assert!(out.depth_true_m[5 * w + 100] <= 0.0);
+        assert_eq!(out.mask[5 * w + 100], 0);
+    }
+
+    #[test]
+    fn rendering_is_deterministic_and_thread_independent() {
+        let s = scenario::unorganized();
+        let world = World::build(&s, &RoutePath::new(&s.route), 3);
+        let scene = Scene::new(&world);
+        let k = intr();
+        let pose = camera();
+        let mut a = RenderBuffers::default();
+        let mut b = RenderBuffers::default();
+        Renderer::new(Textures::new(3), 1).render(&world, &scene, &k, &pose, 5, &mut a);
+        Renderer::new(Textures::new(3), 3).render(&world, &scene, &k, &pose, 5, &mut b);
+        assert_eq!(a.rgb, b.rgb);
+        assert_eq!(a.depth_true_m, b.depth_true_m);
+        assert_eq!(a.mask, b.mask);
+    }
+
+    #[test]
+    fn a_log_casts_a_shadow_on_the_ground() {
+        let world = one_log_world();
+        let scene = Scene::new(&world);
+        let sun = world.sun.towards_sun;
+        // A ground point right "behind" the log's centre as seen from the sun.
+        let centre = Point3::new(0.0, 0.0, 0.175);
+        let t = centre.z / sun.z;
+        let shadowed = centre - sun * t;
+        assert!(scene.shadow.light(&shadowed) < 0.01);
+        assert!(scene.shadow.light(&Point3::new(5.0, 5.0, 0.0)) > 0.99);
+        // The log's own top is lit.
+        assert!(scene.shadow.light(&Point3::new(0.0, 0.0, 0.35 + 0.03)) > 0.99);
+    }
+}
