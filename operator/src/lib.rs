@@ -4,6 +4,7 @@
 //! which subscribes to a site and prints what every machine sends.
 //! The operator never imports the edge: all it knows of it is `loggrip_common::protocol`.
 
+pub mod router;
 pub mod watch;
 
 /// Logs to stderr; `RUST_LOG` overrides the default `info` (zenoh's own chatter at `warn`).

@@ -17,6 +17,8 @@ struct Cli {
 enum Command {
     /// Print one line per message from every machine of a site (or of all sites).
     Watch(loggrip_operator::watch::WatchArgs),
+    /// Run a Zenoh router for edges and operators that connect as clients.
+    Router(loggrip_operator::router::RouterArgs),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +40,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         .build()?;
     match cli.command {
         Command::Watch(args) => runtime.block_on(loggrip_operator::watch::watch(args))?,
+        Command::Router(args) => runtime.block_on(loggrip_operator::router::route(args))?,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,148 @@
+//! Real `loggrip-edge` and `loggrip-operator` processes talking over Zenoh on loopback.
+
+use std::collections::BTreeSet;
+use std::process::Command;
+use std::time::Duration;
+
+use loggrip_tests::{Proc, bin, endpoint, free_port};
+
+fn watcher(args: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin("loggrip-operator"));
+    cmd.args(["watch", "--json", "--site", "it"]).args(args);
+    Proc::spawn("loggrip-operator watch", cmd)
+}
+
+fn edge(machine: &str, args: &[&str]) -> Proc {
+    let mut cmd = Command::new(bin("loggrip-edge"));
+    cmd.args([
+        "run",
+        "--source",
+        "standin",
+        "--site",
+        "it",
+        "--machine",
+        machine,
+        "--frames",
+        "75",
+        "--rate-hz",
+        "25",
+    ])
+    .args(args);
+    Proc::spawn("loggrip-edge run", cmd)
+}
+
+/// Parses the watcher's JSON lines and checks what an operator must see of one edge run.
+fn check_watch_output(stdout: &[u8], machine: &str) {
+    let text = String::from_utf8_lossy(stdout);
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("bad JSON line {l:?}: {e}")))
+        .collect();
+    let mine: Vec<&serde_json::Value> = lines.iter().filter(|l| l["machine"] == machine).collect();
+    let channels: BTreeSet<&str> = mine.iter().filter_map(|l| l["channel"].as_str()).collect();
+    for want in ["status", "detections", "candidates", "alive"] {
+        assert!(
+            channels.contains(want),
+            "no {want} message seen; output:\n{text}"
+        );
+    }
+    assert!(
+        mine.iter().all(|l| l["ok"] == true),
+        "a message was refused:\n{text}"
+    );
+    // Sequence numbers are per sender, shared by its channels; channels have different
+    // priorities, so only the order within one channel is kept.
+    for channel in ["status", "detections", "candidates"] {
+        let seqs: Vec<u64> = mine
+            .iter()
+            .filter(|l| l["channel"] == channel)
+            .filter_map(|l| l["seq"].as_u64())
+            .collect();
+        assert!(
+            seqs.windows(2).all(|w| w[0] < w[1]),
+            "{channel} out of order: {seqs:?}"
+        );
+    }
+    let alive: Vec<&str> = mine
+        .iter()
+        .filter(|l| l["channel"] == "alive")
+        .filter_map(|l| l["summary"].as_str())
+        .collect();
+    assert_eq!(alive.first(), Some(&"online"), "{text}");
+    assert_eq!(
+        alive.last(),
+        Some(&"offline"),
+        "the edge's exit must be seen: {text}"
+    );
+    let detections = mine.iter().filter(|l| l["channel"] == "detections").count();
+    assert!(
+        detections >= 40,
+        "only {detections} of 75 frames arrived:\n{text}"
+    );
+}
+
+#[test]
+fn edge_and_operator_talk_peer_to_peer_on_loopback() {
+    let port = free_port();
+    let watch = watcher(&["--listen", &endpoint(port), "--duration-s", "7"]);
+    std::thread::sleep(Duration::from_millis(800));
+    let edge = edge("peer-1", &["--connect", &endpoint(port)]);
+    let edge_out = edge.wait_with_deadline(Duration::from_secs(30));
+    assert!(
+        edge_out.status.success(),
+        "edge failed: {}",
+        String::from_utf8_lossy(&edge_out.stderr)
+    );
+    let out = watch.wait_with_deadline(Duration::from_secs(30));
+    assert!(
+        out.status.success(),
+        "watch failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    check_watch_output(&out.stdout, "peer-1");
+}
+
+#[test]
+fn edge_and_operator_talk_through_a_router_as_clients() {
+    let port = free_port();
+    let mut router = Command::new(bin("loggrip-operator"));
+    router.args(["router", "--listen", &endpoint(port)]);
+    let _router = Proc::spawn("loggrip-operator router", router);
+    std::thread::sleep(Duration::from_millis(800));
+    let watch = watcher(&[
+        "--mode",
+        "client",
+        "--connect",
+        &endpoint(port),
+        "--duration-s",
+        "7",
+    ]);
+    std::thread::sleep(Duration::from_millis(800));
+    let edge = edge(
+        "client-1",
+        &["--mode", "client", "--connect", &endpoint(port)],
+    );
+    let edge_out = edge.wait_with_deadline(Duration::from_secs(30));
+    assert!(
+        edge_out.status.success(),
+        "edge failed: {}",
+        String::from_utf8_lossy(&edge_out.stderr)
+    );
+    let out = watch.wait_with_deadline(Duration::from_secs(30));
+    assert!(
+        out.status.success(),
+        "watch failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    check_watch_output(&out.stdout, "client-1");
+}
+
+#[test]
+fn a_multicast_endpoint_is_refused_with_a_clear_error() {
+    let mut cmd = Command::new(bin("loggrip-edge"));
+    cmd.args(["run", "--frames", "1", "--connect", "udp/224.0.0.224:7446"]);
+    let out = Proc::spawn("loggrip-edge run", cmd).wait_with_deadline(Duration::from_secs(20));
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("multicast"), "{stderr}");
+}
