@@ -1,0 +1,158 @@
+//! Perception benchmark: the paper's grip estimation and SORT tracking for one 1280x720 frame
+//! with 16 logs.
+//!
+//! Run: `cargo bench -p loggrip-edge --bench perception`
+//!
+//! Targets (issue 4): grip estimation median <= 3 ms per frame on the 2-core development machine
+//! (the paper: 35 ms on an i9-10900K), tracking <= 0.5 ms per frame. The scene is
+//! `grip::synthetic::sixteen_logs()`: exact depth from a ray-cast, every log a grip candidate, so
+//! every mask is processed. Plain `std::time::Instant` timing (no criterion: not a dependency).
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use loggrip_edge::grip::paper::PaperEstimator;
+use loggrip_edge::grip::{self, synthetic};
+use loggrip_edge::track::kalman::BoxPx;
+use loggrip_edge::track::{SortTracker, TrackId, TrackedInstance};
+use rand::{RngExt as _, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Milliseconds.
+struct SummaryMs {
+    min: f64,
+    median: f64,
+    p95: f64,
+}
+
+fn summarise(mut samples: Vec<Duration>) -> SummaryMs {
+    samples.sort_unstable();
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    let at = |q: f64| ms(samples[((samples.len() - 1) as f64 * q).round() as usize]);
+    SummaryMs {
+        min: ms(samples[0]),
+        median: at(0.5),
+        p95: at(0.95),
+    }
+}
+
+fn report(name: &str, runs: usize, s: &SummaryMs, target_ms: f64) {
+    let verdict = if s.median <= target_ms {
+        "ok"
+    } else {
+        "OVER TARGET"
+    };
+    println!(
+        "{name:<28} runs {runs:>5}  min {:>7.3} ms  median {:>7.3} ms  p95 {:>7.3} ms  \
+         (target median <= {target_ms} ms: {verdict})",
+        s.min, s.median, s.p95
+    );
+}
+
+fn main() {
+    let cores = std::thread::available_parallelism().map_or(0, std::num::NonZero::get);
+    println!("machine: nproc = {cores}, single-threaded benchmark");
+
+    let scene = synthetic::sixteen_logs();
+    let rendered = synthetic::render(&scene, 0);
+    let pixels: usize = rendered.instances.iter().map(|i| i.pixels.len()).sum();
+    println!(
+        "scene: {}x{} depth, {} logs, {} visible instances, {} mask pixels",
+        scene.intrinsics.width,
+        scene.intrinsics.height,
+        scene.logs.len(),
+        rendered.instances.len(),
+        pixels
+    );
+
+    // Grip estimation: every instance a candidate (tracked in the previous and this frame).
+    let tracks: Vec<Option<TrackedInstance>> = (0..rendered.instances.len())
+        .map(|i| {
+            Some(TrackedInstance {
+                instance: i,
+                track_id: TrackId(i as u64 + 1),
+                new_track: false,
+                reported: true,
+                matched_previous_frame: true,
+                reported_previous_frame: true,
+                hits: 10,
+                hit_streak: 10,
+                age_frames: 10,
+            })
+        })
+        .collect();
+    let mut paper = PaperEstimator::default();
+    let mut run_grip = || {
+        grip::estimate_frame(
+            &mut paper,
+            black_box(&rendered.frame),
+            black_box(&rendered.instances),
+            black_box(&tracks),
+        )
+    };
+    let check = run_grip();
+    println!(
+        "grip: {} estimates, proposal at {:.2} m, {} skips",
+        check.estimates.len(),
+        check.proposal().map_or(f64::NAN, |e| e.range_m),
+        check.skips.total()
+    );
+    for _ in 0..20 {
+        black_box(run_grip());
+    }
+    let runs = 300;
+    let samples: Vec<Duration> = (0..runs)
+        .map(|_| {
+            let start = Instant::now();
+            black_box(run_grip());
+            start.elapsed()
+        })
+        .collect();
+    report("grip estimation (paper)", runs, &summarise(samples), 3.0);
+
+    // Tracking: the 16 boxes drifting and jittering over a long sequence, one update per frame.
+    let base: Vec<BoxPx> = rendered
+        .instances
+        .iter()
+        .map(|i| BoxPx::from_inclusive_bbox(i.bbox_px))
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let frames: u32 = 2000;
+    let sequence: Vec<Vec<BoxPx>> = (0..frames)
+        .map(|f| {
+            let drift = 0.5 * f64::from(f % 400);
+            base.iter()
+                .map(|b| {
+                    let (jx, jy): (f64, f64) =
+                        (rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0));
+                    BoxPx {
+                        x1: b.x1 + drift + jx,
+                        y1: b.y1 + jy,
+                        x2: b.x2 + drift + jx,
+                        y2: b.y2 + jy,
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    let mut tracker = SortTracker::default();
+    let mut samples = Vec::with_capacity(frames as usize);
+    let mut candidates = 0;
+    for boxes in &sequence {
+        let start = Instant::now();
+        let out = tracker.update_boxes(black_box(boxes));
+        samples.push(start.elapsed());
+        candidates += out.candidates().count();
+    }
+    println!(
+        "tracking: {} tracks alive at the end, {:.1} candidates per frame",
+        tracker.tracks().count(),
+        candidates as f64 / f64::from(frames)
+    );
+    report(
+        "tracking (SORT, 16 boxes)",
+        frames as usize,
+        &summarise(samples),
+        0.5,
+    );
+}
