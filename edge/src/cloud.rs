@@ -145,15 +145,26 @@ impl<'a> DepthCloud<'a> {
         points_in_camera.clear();
         points_in_camera.reserve(mask_pixels.len());
         let mut skips = MaskSkips::default();
+        // Masks are sorted by pixel index, so the row changes rarely: divide only when it does.
+        let (mut row_start, mut row_end, mut y_slope) = (0_u32, 0_u32, 0.0_f64);
         for &pixel in mask_pixels {
-            if pixel as usize >= self.depth_m.len() {
+            let Some(&depth_m) = self.depth_m.get(pixel as usize) else {
                 skips.outside_image += 1;
                 continue;
+            };
+            if !is_valid_depth(depth_m) {
+                skips.no_depth += 1;
+                continue;
             }
-            match self.point_in_camera(pixel) {
-                Some(point) => points_in_camera.push(point),
-                None => skips.no_depth += 1,
+            if pixel < row_start || pixel >= row_end {
+                let v = pixel / self.width;
+                row_start = v * self.width;
+                row_end = row_start + self.width;
+                y_slope = self.y_slope_by_row[v as usize];
             }
+            let z_m = f64::from(depth_m);
+            let x_slope = self.x_slope_by_column[(pixel - row_start) as usize];
+            points_in_camera.push(Point3::new(x_slope * z_m, y_slope * z_m, z_m));
         }
         skips
     }
@@ -272,6 +283,17 @@ mod tests {
         assert!((in_world[1] - world_from_camera * points[1]).norm() < 1e-12);
         let organized = cloud.to_points_in_world(&world_from_camera);
         assert_eq!(organized[6], Some(in_world[1]));
+    }
+
+    #[test]
+    fn unsorted_masks_give_the_same_points() {
+        let depth: Vec<f32> = (0..12).map(|i| 1.0 + i as f32 * 0.5).collect();
+        let cloud = DepthCloud::new(&depth, &intrinsics()).expect("cloud");
+        let mask = [11, 0, 5, 4, 3, 8, 7];
+        let points = cloud.points_under_mask(&mask);
+        for (p, &pixel) in points.iter().zip(&mask) {
+            assert_eq!(Some(*p), cloud.point_in_camera(pixel));
+        }
     }
 
     #[test]
