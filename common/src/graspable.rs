@@ -757,6 +757,33 @@ mod tests {
         assert!(world_from_grapple(&Point3::new(f64::NAN, 0.0, 0.0), &Vector3::x()).is_none());
     }
 
+    proptest::proptest! {
+        /// The range is mirror-symmetric about x = 0 (A and B swap), and a verdict is graspable
+        /// exactly when every condition holds at the centre.
+        #[test]
+        fn mirror_symmetry_and_verdict_consistency(
+            x in -1.0_f64..1.0,
+            y in -0.6_f64..0.6,
+            roll in -0.8_f64..0.8,
+            yaw in -1.2_f64..1.2,
+            radius in 0.05_f64..0.25,
+        ) {
+            let c = g().conditions(x, y, roll, yaw);
+            let m = g().conditions(-x, y, roll, -yaw);
+            proptest::prop_assert_eq!(c.a_left_arm, m.b_right_arm);
+            proptest::prop_assert_eq!(c.b_right_arm, m.a_left_arm);
+            proptest::prop_assert_eq!(
+                (c.c_opening, c.d_height, c.e_sweep, c.f_roll, c.g_yaw),
+                (m.c_opening, m.d_height, m.e_sweep, m.f_roll, m.g_yaw)
+            );
+            let mut s = section(x, y, radius);
+            (s.roll_error_rad, s.yaw_error_rad) = (roll, yaw);
+            let v = g().verdict(&s);
+            proptest::prop_assert_eq!(v.class == GraspClass::Graspable, c.all());
+            proptest::prop_assert_eq!(v.centre, c);
+        }
+    }
+
     #[test]
     fn grapple_config_roundtrips_and_defaults() {
         let json = serde_json::to_string(&g()).expect("serialise");
