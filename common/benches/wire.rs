@@ -11,7 +11,7 @@ use loggrip_common::protocol::edge_to_operator::{
     StageLatency,
 };
 use loggrip_common::protocol::operator_to_edge::{
-    Action, Command, CommandReply, ControlToken, Outcome,
+    Action, Command, CommandReply, ControlToken, OperatorHeartbeat, Outcome,
 };
 use loggrip_common::protocol::{
     BoxPx, CandidateId, MachineId, OperatorId, Pose, RleMask, Sender, SessionEpoch, SiteId,
@@ -202,6 +202,15 @@ fn main() {
                 candidate: CandidateId(5000),
                 edge_epoch: SessionEpoch(0x1234_5678_9abc_def0),
             },
+        },
+    );
+    row(
+        &mut s,
+        "OperatorHeartbeat",
+        "10 Hz",
+        OperatorHeartbeat {
+            operator: anna.clone(),
+            control_token: Some(token),
         },
     );
     row(

@@ -9,7 +9,8 @@ use loggrip_common::protocol::edge_to_operator::{
     StageLatency,
 };
 use loggrip_common::protocol::operator_to_edge::{
-    Action, Command, CommandReply, ControlToken, OperatingMode, Outcome, RejectReason,
+    Action, Command, CommandReply, ControlToken, OperatingMode, OperatorHeartbeat, Outcome,
+    RejectReason,
 };
 use loggrip_common::protocol::{
     self, BoxPx, CandidateId, Envelope, MAX_MESSAGE_BYTES, MachineId, MessageKind, OperatorId,
@@ -467,6 +468,11 @@ proptest! {
     #[test]
     fn replies_round_trip(s in sender(), body in reply()) { round_trip(s, body)?; }
 
+    #[test]
+    fn heartbeats_round_trip(s in sender(), operator in operator(), control_token in prop::option::of(token())) {
+        round_trip(s, OperatorHeartbeat { operator, control_token })?;
+    }
+
     /// Random bytes never panic, whatever kind we ask for.
     #[test]
     fn random_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..2048)) {
@@ -476,6 +482,7 @@ proptest! {
         let _ = protocol::decode::<EdgeEvent>(&bytes);
         let _ = protocol::decode::<Command>(&bytes);
         let _ = protocol::decode::<CommandReply>(&bytes);
+        let _ = protocol::decode::<OperatorHeartbeat>(&bytes);
     }
 
     /// Flipping bytes of a valid message gives the message back or an error, never a panic.

@@ -8,14 +8,17 @@ use libfuzzer_sys::fuzz_target;
 use loggrip_common::protocol::edge_to_operator::{
     Detections, EdgeEvent, EdgeStatus, GripCandidates,
 };
-use loggrip_common::protocol::operator_to_edge::{Command, CommandReply};
+use loggrip_common::protocol::operator_to_edge::{Command, CommandReply, OperatorHeartbeat};
 use loggrip_common::protocol::{WireMessage, decode, encode};
 
 fn check<M: WireMessage + PartialEq + std::fmt::Debug>(data: &[u8]) {
     if let Ok(envelope) = decode::<M>(data) {
         let bytes = encode(&envelope).expect("a decoded message encodes");
         let again = decode::<M>(&bytes).expect("a re-encoded message decodes");
-        assert_eq!(again, envelope, "decode -> encode -> decode changed the message");
+        assert_eq!(
+            again, envelope,
+            "decode -> encode -> decode changed the message"
+        );
     }
 }
 
@@ -26,4 +29,5 @@ fuzz_target!(|data: &[u8]| {
     check::<EdgeEvent>(data);
     check::<Command>(data);
     check::<CommandReply>(data);
+    check::<OperatorHeartbeat>(data);
 });

@@ -11,6 +11,7 @@ use loggrip_common::protocol::edge_to_operator::{
     Detections, EdgeEvent, EdgeStatus, GripCandidates,
 };
 use loggrip_common::protocol::keys::{self, Channel, MachineKeys};
+use loggrip_common::protocol::operator_to_edge::OperatorHeartbeat;
 use loggrip_common::protocol::{self, ProtocolError, SiteId};
 
 /// Arguments of `loggrip-operator watch`.
@@ -110,6 +111,10 @@ fn summary_of(channel: Channel, payload: &[u8]) -> Result<(u64, String), Protoco
         Channel::Events => {
             let m = protocol::decode::<EdgeEvent>(payload)?;
             (m.header.seq, format!("{:?}", m.body))
+        }
+        Channel::OperatorHeartbeat => {
+            let m = protocol::decode::<OperatorHeartbeat>(payload)?;
+            (m.header.seq, format!("heartbeat from {}", m.body.operator))
         }
         Channel::Command | Channel::Alive | Channel::CameraJpeg | Channel::Cloud => {
             (0, format!("{} bytes", payload.len()))

@@ -24,6 +24,8 @@ pub enum Channel {
     Command,
     /// The edge's liveliness token: present while the edge runs.
     Alive,
+    /// `OperatorHeartbeat`s from the controlling operator to the edge (its watchdog).
+    OperatorHeartbeat,
     /// Downsampled JPEG camera frames (raw JPEG bytes, not an envelope).
     CameraJpeg,
     /// Quantised point cloud of the logs.
@@ -31,13 +33,14 @@ pub enum Channel {
 }
 
 impl Channel {
-    pub const ALL: [Self; 8] = [
+    pub const ALL: [Self; 9] = [
         Self::Status,
         Self::Detections,
         Self::Candidates,
         Self::Events,
         Self::Command,
         Self::Alive,
+        Self::OperatorHeartbeat,
         Self::CameraJpeg,
         Self::Cloud,
     ];
@@ -51,6 +54,7 @@ impl Channel {
             Self::Events => "events",
             Self::Command => "command",
             Self::Alive => "alive",
+            Self::OperatorHeartbeat => "operator/heartbeat",
             Self::CameraJpeg => "camera/jpeg",
             Self::Cloud => "cloud",
         }
@@ -63,6 +67,8 @@ impl Channel {
         let (priority, congestion, express) = match self {
             // Commands and their replies must get through, first, and now.
             Self::Command => (RealTime, Block, true),
+            // The watchdog's input: late is as bad as lost, so never queue behind others.
+            Self::OperatorHeartbeat => (RealTime, Drop, true),
             // Events are the audit trail: never dropped.
             Self::Events => (InteractiveHigh, Block, true),
             // A candidate is only worth anything while it is fresh.

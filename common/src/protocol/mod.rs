@@ -54,16 +54,18 @@ pub enum MessageKind {
     EdgeEvent = 4,
     Command = 5,
     CommandReply = 6,
+    OperatorHeartbeat = 7,
 }
 
 impl MessageKind {
-    pub const ALL: [Self; 6] = [
+    pub const ALL: [Self; 7] = [
         Self::EdgeStatus,
         Self::Detections,
         Self::GripCandidates,
         Self::EdgeEvent,
         Self::Command,
         Self::CommandReply,
+        Self::OperatorHeartbeat,
     ];
 
     /// The kind whose wire byte is `byte`.

@@ -82,6 +82,16 @@ pub struct Command {
     pub action: Action,
 }
 
+/// "I am still here": sent by the controlling operator several times a second (default every
+/// 100 ms) on the machine's heartbeat key. While a grip is pending or running, an edge that hears
+/// none for its watchdog period (default 500 ms) goes to hold: it never waits for Zenoh's lease.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OperatorHeartbeat {
+    pub operator: OperatorId,
+    /// The token of the control the operator holds, if any.
+    pub control_token: Option<ControlToken>,
+}
+
 /// Why the edge refused a command. Every refusal is one of these, never a silent drop.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum RejectReason {

@@ -3,7 +3,7 @@
 use super::edge_to_operator::{
     DetectedLog, Detections, EdgeEvent, EdgeStatus, GripCandidate, GripCandidates,
 };
-use super::operator_to_edge::{Command, CommandReply, Outcome, RejectReason};
+use super::operator_to_edge::{Command, CommandReply, OperatorHeartbeat, Outcome, RejectReason};
 use super::{Header, Invalid, MessageKind, WireMessage};
 
 /// Largest image side we accept (pixels); the ZED2i's largest mode is 2208x1242.
@@ -276,5 +276,15 @@ impl WireMessage for CommandReply {
             Outcome::Accepted { .. } => Ok(()),
             Outcome::Rejected { reason: r } => reason("outcome.reason", r),
         }
+    }
+}
+
+impl WireMessage for OperatorHeartbeat {
+    const KIND: MessageKind = MessageKind::OperatorHeartbeat;
+
+    fn validate(&self) -> Result<(), Invalid> {
+        self.operator
+            .check()
+            .map_err(|e| Invalid::new("operator", e.to_string()))
     }
 }
