@@ -19,6 +19,9 @@ enum Command {
     Run(loggrip_edge::run::RunArgs),
     /// Simulator tools: export recordings of the simulated field experiments.
     Sim(loggrip_edge::sim::cli::SimArgs),
+    /// Evaluate grip estimation against the truth of a simulated or recorded source, and print
+    /// the paper's tables.
+    Eval(loggrip_edge::eval::cli::EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -43,6 +46,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             runtime.block_on(loggrip_edge::run::run(args))?;
         }
         Command::Sim(args) => loggrip_edge::sim::cli::run(&args)?,
+        Command::Eval(args) => loggrip_edge::eval::cli::run(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -90,8 +90,13 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 break;
             }
             _ = status_tick.tick() => {
-                let period_s = last_status.elapsed().as_secs_f64().max(1e-3);
-                let fps = (frame_id - frames_at_last_status) as f64 / period_s;
+                // The first status goes out at start-up, before a rate can be measured.
+                let period_s = last_status.elapsed().as_secs_f64();
+                let fps = if period_s >= 0.5 {
+                    (frame_id - frames_at_last_status) as f64 / period_s
+                } else {
+                    0.0
+                };
                 frames_at_last_status = frame_id;
                 last_status = Instant::now();
                 let status = EdgeStatus {
