@@ -7,6 +7,7 @@
 //! [`run`] is the main loop.
 
 pub mod cloud;
+pub mod eval;
 pub mod frame;
 pub mod grip;
 pub mod link;

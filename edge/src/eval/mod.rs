@@ -17,6 +17,8 @@
 //! - [`ErrorAccumulator`] sums an experiment into RMSEs, the maximum axial error and the
 //!   graspable / on-the-border percentages.
 
+pub mod cli;
+
 use loggrip_common::graspable::{self, CrossSection, Frustum, Grapple, GraspClass, GraspVerdict};
 use nalgebra::{Point3, Vector3};
 
