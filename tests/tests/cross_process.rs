@@ -146,3 +146,38 @@ fn a_multicast_endpoint_is_refused_with_a_clear_error() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("multicast"), "{stderr}");
 }
+
+#[test]
+fn help_explains_every_command() {
+    for (bin_name, subcommands) in [
+        ("loggrip-edge", &["run", "sim", "eval"][..]),
+        ("loggrip-operator", &["watch", "router"][..]),
+    ] {
+        let out = Command::new(bin(bin_name)).arg("--help").output().unwrap();
+        assert!(out.status.success());
+        let help = String::from_utf8_lossy(&out.stdout);
+        for sub in subcommands {
+            assert!(
+                help.contains(sub),
+                "{bin_name} --help does not mention {sub}:\n{help}"
+            );
+        }
+        // The shared Zenoh flags are on every command that opens a session.
+        let sub = subcommands[0];
+        let out = Command::new(bin(bin_name))
+            .args([sub, "--help"])
+            .output()
+            .unwrap();
+        let help = String::from_utf8_lossy(&out.stdout);
+        for flag in ["--config", "--mode", "--connect", "--listen"] {
+            assert!(
+                help.contains(flag),
+                "{bin_name} {sub} --help lacks {flag}:\n{help}"
+            );
+        }
+        assert!(
+            help.contains("Multicast scouting is switched off"),
+            "{help}"
+        );
+    }
+}
