@@ -144,20 +144,35 @@ impl RecordingWriter {
             dir: dir.to_owned(),
             intrinsics: *intrinsics,
             depth_scale: DEFAULT_DEPTH_SCALE,
-            rgb: list("rgb.txt", &format!("# color images\n{fmt}# timestamp filename\n"))?,
-            depth: list("depth.txt", &format!("# depth maps\n{fmt}# timestamp filename\n"))?,
+            rgb: list(
+                "rgb.txt",
+                &format!("# color images\n{fmt}# timestamp filename\n"),
+            )?,
+            depth: list(
+                "depth.txt",
+                &format!("# depth maps\n{fmt}# timestamp filename\n"),
+            )?,
             poses: list(
                 "groundtruth.txt",
-                &format!("# world_from_camera (the pose the edge uses)\n{fmt}# timestamp tx ty tz qx qy qz qw\n"),
+                &format!(
+                    "# world_from_camera (the pose the edge uses)\n{fmt}# timestamp tx ty tz qx qy qz qw\n"
+                ),
             )?,
             mask: with_truth
-                .then(|| list("mask.txt", &format!("# instance masks\n{fmt}# timestamp filename\n")))
+                .then(|| {
+                    list(
+                        "mask.txt",
+                        &format!("# instance masks\n{fmt}# timestamp filename\n"),
+                    )
+                })
                 .transpose()?,
             truth_poses: with_truth
                 .then(|| {
                     list(
                         "truth_poses.txt",
-                        &format!("# true world_from_camera\n{fmt}# timestamp tx ty tz qx qy qz qw\n"),
+                        &format!(
+                            "# true world_from_camera\n{fmt}# timestamp tx ty tz qx qy qz qw\n"
+                        ),
                     )
                 })
                 .transpose()?,
@@ -214,7 +229,8 @@ impl RecordingWriter {
         let p = self.dir.join("depth.txt");
         writeln!(self.depth, "{stamp} {depth_rel}").map_err(io_err(&p))?;
         let p = self.dir.join("groundtruth.txt");
-        writeln!(self.poses, "{stamp} {}", tum_pose(&frame.world_from_camera)).map_err(io_err(&p))?;
+        writeln!(self.poses, "{stamp} {}", tum_pose(&frame.world_from_camera))
+            .map_err(io_err(&p))?;
         let truth = frame.truth.as_ref();
         if let (Some(list), Some(mask)) = (
             self.mask.as_mut(),
@@ -265,13 +281,17 @@ impl RecordingWriter {
             f.flush().map_err(io_err(&self.dir.join("mask.txt")))?;
         }
         if let Some(f) = self.truth_poses.as_mut() {
-            f.flush().map_err(io_err(&self.dir.join("truth_poses.txt")))?;
+            f.flush()
+                .map_err(io_err(&self.dir.join("truth_poses.txt")))?;
         }
         Ok(self.frames)
     }
 }
 
-fn luma16(k: &CameraIntrinsics, data: Vec<u16>) -> Result<ImageBuffer<Luma<u16>, Vec<u16>>, SourceError> {
+fn luma16(
+    k: &CameraIntrinsics,
+    data: Vec<u16>,
+) -> Result<ImageBuffer<Luma<u16>, Vec<u16>>, SourceError> {
     ImageBuffer::from_raw(k.width, k.height, data).ok_or_else(|| SourceError::NoFrames {
         dir: PathBuf::new(),
         detail: "image buffer size".to_owned(),
@@ -279,7 +299,10 @@ fn luma16(k: &CameraIntrinsics, data: Vec<u16>) -> Result<ImageBuffer<Luma<u16>,
 }
 
 /// PNG with fixed settings (fast deflate, Sub filter), so exports are byte-identical.
-fn write_png<P>(path: &Path, img: &ImageBuffer<P, impl std::ops::Deref<Target = [P::Subpixel]>>) -> Result<(), SourceError>
+fn write_png<P>(
+    path: &Path,
+    img: &ImageBuffer<P, impl std::ops::Deref<Target = [P::Subpixel]>>,
+) -> Result<(), SourceError>
 where
     P: image::Pixel + image::PixelWithColorType,
     [P::Subpixel]: image::EncodableLayout,
@@ -435,7 +458,8 @@ impl RecordingSource {
 
     /// Keeps at most `n` frames.
     pub fn truncate(&mut self, n: u64) {
-        self.frames.truncate(usize::try_from(n).unwrap_or(usize::MAX));
+        self.frames
+            .truncate(usize::try_from(n).unwrap_or(usize::MAX));
     }
 
     fn read_frame(&self, index: usize) -> Result<Frame, SourceError> {
@@ -461,7 +485,13 @@ impl RecordingSource {
         let depth_m = depth_raw
             .into_raw()
             .into_iter()
-            .map(|v| if v == 0 { 0.0 } else { (f64::from(v) / scale) as f32 })
+            .map(|v| {
+                if v == 0 {
+                    0.0
+                } else {
+                    (f64::from(v) / scale) as f32
+                }
+            })
             .collect();
         let instance_mask = match &files.mask {
             None => None,
@@ -575,8 +605,7 @@ fn read_camera(path: &Path) -> Result<CameraFile, SourceError> {
         }
         None => return Err(parse(1, format!("no \"format\": \"{FORMAT_V1}\""))),
     }
-    let camera: CameraFile =
-        serde_json::from_value(value).map_err(|e| parse(1, e.to_string()))?;
+    let camera: CameraFile = serde_json::from_value(value).map_err(|e| parse(1, e.to_string()))?;
     let checks = [
         ("width", camera.width > 0 && camera.width <= 16384),
         ("height", camera.height > 0 && camera.height <= 16384),
@@ -584,7 +613,10 @@ fn read_camera(path: &Path) -> Result<CameraFile, SourceError> {
         ("fy", camera.fy.is_finite() && camera.fy > 0.0),
         ("cx", camera.cx.is_finite()),
         ("cy", camera.cy.is_finite()),
-        ("depth_scale", camera.depth_scale.is_finite() && camera.depth_scale > 0.0),
+        (
+            "depth_scale",
+            camera.depth_scale.is_finite() && camera.depth_scale > 0.0,
+        ),
         (
             "baseline_m",
             camera.baseline_m.is_none_or(|b| b.is_finite() && b > 0.0),
@@ -616,7 +648,9 @@ fn read_text(path: &Path, required: bool) -> Result<Option<String>, SourceError>
             Ok(None)
         };
     }
-    std::fs::read_to_string(path).map(Some).map_err(io_err(path))
+    std::fs::read_to_string(path)
+        .map(Some)
+        .map_err(io_err(path))
 }
 
 fn parse_stamp(path: &Path, line: usize, token: &str) -> Result<f64, SourceError> {
@@ -631,7 +665,11 @@ fn parse_stamp(path: &Path, line: usize, token: &str) -> Result<f64, SourceError
         })
 }
 
-fn read_list(dir: &Path, name: &str, required: bool) -> Result<Option<Vec<ListEntry>>, SourceError> {
+fn read_list(
+    dir: &Path,
+    name: &str,
+    required: bool,
+) -> Result<Option<Vec<ListEntry>>, SourceError> {
     let path = dir.join(name);
     let Some(text) = read_text(&path, required)? else {
         return Ok(None);
@@ -698,7 +736,11 @@ fn read_trajectory(path: &Path, required: bool) -> Result<Option<Vec<PoseEntry>>
     Ok(Some(out))
 }
 
-fn load_image(list: &Path, entry: &ListEntry, k: &CameraIntrinsics) -> Result<DynamicImage, SourceError> {
+fn load_image(
+    list: &Path,
+    entry: &ListEntry,
+    k: &CameraIntrinsics,
+) -> Result<DynamicImage, SourceError> {
     let err = |message: String| SourceError::Image {
         list: list.to_owned(),
         line: entry.line,
@@ -754,7 +796,15 @@ mod tests {
             stamp_s: i as f64 / 15.0,
             intrinsics: k,
             rgb: (0..n * 3).map(|j| (j as u64 * 7 + i) as u8).collect(),
-            depth_m: (0..n).map(|j| if j % 5 == 0 { 0.0 } else { 1.0 + j as f32 * 0.01 }).collect(),
+            depth_m: (0..n)
+                .map(|j| {
+                    if j % 5 == 0 {
+                        0.0
+                    } else {
+                        1.0 + j as f32 * 0.01
+                    }
+                })
+                .collect(),
             world_from_camera: Isometry3::from_parts(
                 Translation3::new(1.0, 2.0 + i as f64, 3.0),
                 UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3 + i as f64 * 0.01),
@@ -798,9 +848,15 @@ mod tests {
             for (a, b) in got.depth_m.iter().zip(&want.depth_m) {
                 assert!((a - b).abs() <= 0.0005 + 1e-6, "{a} vs {b}");
             }
-            let dp = got.world_from_camera.translation.vector - want.world_from_camera.translation.vector;
+            let dp = got.world_from_camera.translation.vector
+                - want.world_from_camera.translation.vector;
             assert!(dp.norm() < 1e-5);
-            assert!(got.world_from_camera.rotation.angle_to(&want.world_from_camera.rotation) < 1e-6);
+            assert!(
+                got.world_from_camera
+                    .rotation
+                    .angle_to(&want.world_from_camera.rotation)
+                    < 1e-6
+            );
             let truth = got.truth.unwrap();
             assert_eq!(truth.instance_mask, want.truth.unwrap().instance_mask);
             assert!(truth.world_from_camera.is_some());
@@ -835,7 +891,10 @@ mod tests {
     #[test]
     fn bad_camera_json_names_file_and_line() {
         let cases = [
-            ("{\n  \"format\": \"loggrip-recording/1\",\n  \"width\": \n}", "camera.json:4"),
+            (
+                "{\n  \"format\": \"loggrip-recording/1\",\n  \"width\": \n}",
+                "camera.json:4",
+            ),
             ("{\n\"format\": \"tum\"\n}", "camera.json:2"),
             (
                 "{\"format\": \"loggrip-recording/1\", \"width\": 8, \"height\": 6, \"fx\": 5,\n\"fy\": 5, \"cx\": 4, \"cy\": 3}",
@@ -861,10 +920,26 @@ mod tests {
         let cases = [
             ("rgb.txt", "# c\n0.0\n", "rgb.txt:2"),
             ("rgb.txt", "# c\nabc rgb/000000.png\n", "rgb.txt:2"),
-            ("depth.txt", "\n\n0.0 depth/000000.png\nnan x\n", "depth.txt:4"),
-            ("groundtruth.txt", "# x\n0.0 1 2 3 0 0 0\n", "groundtruth.txt:2"),
-            ("groundtruth.txt", "0.0 1 2 3 0 0 0 x\n", "groundtruth.txt:1"),
-            ("groundtruth.txt", "0.0 1 2 3 0 0 0 0\n", "groundtruth.txt:1"),
+            (
+                "depth.txt",
+                "\n\n0.0 depth/000000.png\nnan x\n",
+                "depth.txt:4",
+            ),
+            (
+                "groundtruth.txt",
+                "# x\n0.0 1 2 3 0 0 0\n",
+                "groundtruth.txt:2",
+            ),
+            (
+                "groundtruth.txt",
+                "0.0 1 2 3 0 0 0 x\n",
+                "groundtruth.txt:1",
+            ),
+            (
+                "groundtruth.txt",
+                "0.0 1 2 3 0 0 0 0\n",
+                "groundtruth.txt:1",
+            ),
             ("mask.txt", "0.0\n", "mask.txt:1"),
             ("logs.json", "{\"logs\": [\n{\"id\": 1}\n]}", "logs.json:2"),
         ];

@@ -114,8 +114,9 @@ fn open(args: &ScenarioArgs, frames: Option<u64>) -> anyhow::Result<SimSource> {
 pub fn export(args: &ExportArgs) -> anyhow::Result<u64> {
     let mut sim = open(&args.scenario, args.frames)?;
     let baseline = Some(sim.scenario().stereo.baseline_m);
-    let mut writer = RecordingWriter::create(&args.out, &sim.intrinsics(), baseline, !args.no_truth)
-        .with_context(|| format!("creating recording {}", args.out.display()))?;
+    let mut writer =
+        RecordingWriter::create(&args.out, &sim.intrinsics(), baseline, !args.no_truth)
+            .with_context(|| format!("creating recording {}", args.out.display()))?;
     if !args.no_truth {
         writer.write_logs(&sim.world().logs_truth())?;
     }
@@ -155,8 +156,7 @@ pub fn render(args: &RenderArgs) -> anyhow::Result<()> {
     let k = f.frame.intrinsics;
     let name = &sim.scenario().name;
     let rgb: ImageBuffer<Rgb<u8>, Vec<u8>> =
-        ImageBuffer::from_raw(k.width, k.height, f.frame.rgb.clone())
-            .context("rgb buffer size")?;
+        ImageBuffer::from_raw(k.width, k.height, f.frame.rgb.clone()).context("rgb buffer size")?;
     let depth = colourise_depth(&f.frame.depth_m, k.width, k.height, 10.0)?;
     let mask = colourise_mask(
         f.frame

@@ -1,13 +1,16 @@
 //! The crane hook: execute a grip at a target pose; the world removes the log if (and only if)
 //! the target has the true log inside the grapple's graspable range, and reports the result.
 //!
-//! The graspable-range test is a function `fn(&GripTarget, &LogTruth) -> bool` so the one in
-//! `loggrip_common::graspable` (METHOD.md eq. 1-11) can be plugged in; [`default_grasp_test`]
-//! is this module's own reading of the same equations, used until then.
+//! The graspable-range test is a plain function `fn(&GripTarget, &LogTruth) -> bool`
+//! ([`GraspTest`]); the default, [`default_grasp_test`], is `loggrip_common::graspable`
+//! (METHOD.md eq. 1-11, with its documented reconstructions): the true log's cross-section centre
+//! at the grip station must be in `P_in` ("on the border" does not hold a log). In addition the
+//! station must lie on the log, give or take half the arm width: a grapple closing beyond a log's
+//! end holds nothing (the paper's verdict ignores this; a crane cannot).
 
-use nalgebra::{Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
+use loggrip_common::graspable::{self, Frustum, Grapple, GraspClass};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use super::geometry::frustum_centroid_from_small_end_m;
 use super::world::World;
 use crate::frame::LogTruth;
 
@@ -20,6 +23,17 @@ pub struct GripTarget {
 }
 
 impl GripTarget {
+    /// The grapple for an estimate (grip point + log axis), as `loggrip_common::graspable`
+    /// places it: z along the axis, y world up made orthogonal to it. `None` for a vertical or
+    /// zero axis or a non-finite point.
+    pub fn from_estimate(grip_point_world: Point3<f64>, axis_world: Vector3<f64>) -> Option<Self> {
+        let pose = graspable::world_from_grapple(&grip_point_world, &axis_world)?;
+        Some(Self {
+            position_world: grip_point_world,
+            world_from_grapple: pose.rotation,
+        })
+    }
+
     /// A level grapple at `position_world` with its z axis along the horizontal part of
     /// `log_axis_world` and y up.
     pub fn level(position_world: Point3<f64>, log_axis_world: Vector3<f64>) -> Self {
@@ -38,6 +52,14 @@ impl GripTarget {
                 &Rotation3::from_matrix_unchecked(m),
             ),
         }
+    }
+
+    /// The grapple pose as an isometry.
+    pub fn world_from_grapple_pose(&self) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::from(self.position_world.coords),
+            self.world_from_grapple,
+        )
     }
 }
 
@@ -64,64 +86,32 @@ pub struct GripReport {
     pub logs_left: usize,
 }
 
-/// Grapple dimensions (Nansei BHS10MMR-3, METHOD.md).
-pub mod grapple {
-    pub const R: f64 = 0.660;
-    pub const L: f64 = 1.430;
-    pub const H: f64 = 0.458;
-    pub const HC: f64 = 0.035;
-    pub const W: f64 = 0.402;
+/// A log as `loggrip_common::graspable` describes it.
+pub fn frustum(log: &LogTruth) -> Frustum {
+    Frustum {
+        small_end: log.small_end,
+        large_end: log.large_end,
+        small_radius_m: log.small_diameter_m / 2.0,
+        large_radius_m: log.large_diameter_m / 2.0,
+    }
 }
 
-/// The true log's cross-section centre at the grip station (the axis point nearest the
-/// target), in the grapple frame, and the log axis in the grapple frame (pointing along +z);
-/// `None` when the station lies beyond the log's ends by more than half the grapple width.
-pub fn log_in_grapple(target: &GripTarget, log: &LogTruth) -> Option<(Vector3<f64>, Vector3<f64>)> {
-    let axis = log.large_end - log.small_end;
-    let len = axis.norm();
-    if len < 1e-9 {
-        return None;
-    }
-    let e = axis / len;
-    let s = (target.position_world - log.small_end).dot(&e);
-    if s < -grapple::W / 2.0 || s > len + grapple::W / 2.0 {
-        return None;
-    }
-    let centre = log.small_end + e * s.clamp(0.0, len);
-    let inv = target.world_from_grapple.inverse();
-    let c = inv * (centre - target.position_world);
-    let mut a = inv * e;
-    if a.z < 0.0 {
-        a = -a;
-    }
-    Some((c, a))
-}
-
-/// METHOD.md `P_in` = A and B and C and D and E and F and G for the log's cross-section centre.
+/// `loggrip_common::graspable`'s verdict is `Graspable` and the grip station lies on the log
+/// (within half the arm width beyond an end).
 pub fn default_grasp_test(target: &GripTarget, log: &LogTruth) -> bool {
-    use grapple::{H, HC, L, R, W};
-    let Some((c, a)) = log_in_grapple(target, log) else {
+    let grapple = Grapple::default();
+    let f = frustum(log);
+    let Some(section) = graspable::cross_section_in_grapple(&target.world_from_grapple_pose(), &f)
+    else {
         return false;
     };
-    let (x, y) = (c.x, c.y);
-    let b = H / 2.0 + HC;
-    let a1 = -L / 2.0 + (R * R - (H + HC) * (H + HC)).sqrt();
-    let a2 = -a1;
-    let in_a = (x - a1).powi(2) + (y - b).powi(2) <= R * R;
-    let in_b = (x - a2).powi(2) + (y - b).powi(2) <= R * R;
-    let in_c = -L / 2.0 < x && x < L / 2.0;
-    let in_d = y < H / 2.0;
-    // E: the trapezoid from the bottom edge (y = b - R, |x| <= L/2) up to the pivots.
-    let in_e = y >= b - R && y <= b && {
-        let frac = (y - (b - R)) / R;
-        let half = L / 2.0 + (a2 - L / 2.0) * frac;
-        x.abs() <= half
+    let Some(axis) = f.axis_unit() else {
+        return false;
     };
-    let roll = a.y.atan2(a.z).abs();
-    let yaw = a.x.atan2(a.z).abs();
-    let in_f = H - 2.0 * y > 0.0 && roll < ((H - 2.0 * y) / (2.0 * W)).atan();
-    let in_g = L - 2.0 * x.abs() > 0.0 && yaw < ((L - 2.0 * x.abs()) / (2.0 * W)).atan();
-    in_a && in_b && in_c && in_d && in_e && in_f && in_g
+    let station = target.world_from_grapple_pose() * section.centre_in_grapple;
+    let s = (station - f.small_end).dot(&axis);
+    let on_log = s >= -grapple.arm_width_m / 2.0 && s <= f.length_m() + grapple.arm_width_m / 2.0;
+    on_log && grapple.verdict(&section).class == GraspClass::Graspable
 }
 
 /// Executes a grip: among the logs that `test` says are held, removes the one whose
@@ -168,14 +158,8 @@ fn axis_distance(p: &Point3<f64>, log: &LogTruth) -> f64 {
 }
 
 /// The paper's true grip point: on the log's top surface above its centre of gravity.
-pub fn true_grip_point(log: &LogTruth) -> Point3<f64> {
-    let ab = log.large_end - log.small_end;
-    let len = ab.norm();
-    let (r1, r2) = (log.small_diameter_m / 2.0, log.large_diameter_m / 2.0);
-    let s = frustum_centroid_from_small_end_m(len, r1, r2);
-    let centre = log.small_end + ab * (s / len.max(1e-12));
-    let r = r1 + (r2 - r1) * s / len.max(1e-12);
-    centre + Vector3::z() * r
+pub fn true_grip_point(log: &LogTruth) -> Option<Point3<f64>> {
+    frustum(log).true_grip_point()
 }
 
 #[cfg(test)]
@@ -197,10 +181,13 @@ mod tests {
     #[test]
     fn grip_on_the_top_surface_is_graspable() {
         let l = log();
-        let top = true_grip_point(&l);
+        let top = true_grip_point(&l).unwrap();
         assert!((top - Point3::new(2.0, 0.0, 0.3)).norm() < 1e-9);
         // Grapple centre on the top surface: the log centre is 0.15 m below (y = -0.15).
-        assert!(default_grasp_test(&GripTarget::level(top, Vector3::x()), &l));
+        assert!(default_grasp_test(
+            &GripTarget::level(top, Vector3::x()),
+            &l
+        ));
         // 0.5 m to the side along x of the grapple: outside C / arms.
         let side = GripTarget::level(top + Vector3::new(0.0, 0.8, 0.0), Vector3::x());
         assert!(!default_grasp_test(&side, &l));
@@ -216,10 +203,12 @@ mod tests {
     }
 
     #[test]
-    fn hand_computed_pivot_position() {
-        use grapple::{H, HC, L, R};
-        let a1 = -L / 2.0 + (R * R - (H + HC) * (H + HC)).sqrt();
-        assert!((a1 + 0.276).abs() < 0.002, "{a1}");
+    fn estimate_targets_match_level_targets_for_level_logs() {
+        let a = GripTarget::from_estimate(Point3::new(1.0, 2.0, 0.3), Vector3::new(3.0, 1.0, 0.0))
+            .unwrap();
+        let b = GripTarget::level(Point3::new(1.0, 2.0, 0.3), Vector3::new(3.0, 1.0, 0.0));
+        assert!(a.world_from_grapple.angle_to(&b.world_from_grapple) < 1e-9);
+        assert!(GripTarget::from_estimate(Point3::origin(), Vector3::z()).is_none());
     }
 
     #[test]
@@ -228,14 +217,20 @@ mod tests {
         let mut world = World::build(&s, &RoutePath::new(&s.route), 1);
         let target_log = world.logs[2].truth;
         let axis = target_log.large_end - target_log.small_end;
-        let miss = GripTarget::level(true_grip_point(&target_log) + Vector3::z() * 1.0, axis);
+        let miss = GripTarget::level(
+            true_grip_point(&target_log).unwrap() + Vector3::z() * 1.0,
+            axis,
+        );
         let report = execute_grip(&mut world, &miss, default_grasp_test);
         assert!(matches!(
             report.outcome,
-            GripOutcome::Missed { nearest_log_id: Some(3), .. }
+            GripOutcome::Missed {
+                nearest_log_id: Some(3),
+                ..
+            }
         ));
         assert_eq!(report.logs_left, 5);
-        let hit = GripTarget::level(true_grip_point(&target_log), axis);
+        let hit = GripTarget::level(true_grip_point(&target_log).unwrap(), axis);
         let report = execute_grip(&mut world, &hit, default_grasp_test);
         assert_eq!(report.outcome, GripOutcome::Gripped { log_id: 3 });
         assert_eq!(report.logs_left, 4);

@@ -45,7 +45,11 @@ impl TruncatedCone {
     ) -> Option<Self> {
         let d = b - a;
         let length_m = d.norm();
-        if length_m.is_nan() || length_m <= 1e-9 || !radius_a_m.is_finite() || !radius_b_m.is_finite() {
+        if length_m.is_nan()
+            || length_m <= 1e-9
+            || !radius_a_m.is_finite()
+            || !radius_b_m.is_finite()
+        {
             return None;
         }
         let axis = d / length_m;
@@ -204,7 +208,8 @@ pub fn mix64(mut x: u64) -> u64 {
 
 /// A seed derived from a base seed and a list of tags (frame index, purpose, ...).
 pub fn derive_seed(seed: u64, tags: &[u64]) -> u64 {
-    tags.iter().fold(mix64(seed), |acc, &t| mix64(acc ^ mix64(t)))
+    tags.iter()
+        .fold(mix64(seed), |acc, &t| mix64(acc ^ mix64(t)))
 }
 
 #[cfg(test)]
@@ -259,7 +264,10 @@ mod tests {
                 f64::INFINITY,
             )
             .unwrap();
-        assert!((t - 1.5).abs() < 1e-9, "unnormalised dir: t in units of dir");
+        assert!(
+            (t - 1.5).abs() < 1e-9,
+            "unnormalised dir: t in units of dir"
+        );
         assert_eq!(s, ConeSurface::CapB);
     }
 
@@ -315,9 +323,14 @@ mod tests {
     #[test]
     fn full_cone_ignores_mirrored_nappe() {
         // Apex at a (radius 0), radius 1 at b; a ray passing beyond the apex must miss.
-        let c =
-            TruncatedCone::new(Point3::origin(), Point3::new(0.0, 0.0, -2.0), 0.0, 1.0, false)
-                .unwrap();
+        let c = TruncatedCone::new(
+            Point3::origin(),
+            Point3::new(0.0, 0.0, -2.0),
+            0.0,
+            1.0,
+            false,
+        )
+        .unwrap();
         let hit = c.intersect(
             &Point3::new(0.3, -5.0, 1.0),
             &Vector3::new(0.0, 1.0, 0.0),

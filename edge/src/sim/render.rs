@@ -21,7 +21,9 @@ use crate::frame::CameraIntrinsics;
 const FAR_M: f64 = 400.0;
 const NEAR_M: f64 = 0.05;
 const BAND_ROWS: usize = 8;
-const SHADOW_TEXEL_M: f64 = 0.04;
+const SHADOW_TEXEL_M: f64 = 0.05;
+/// Shadow map depth quantum along the sun direction (m).
+const SHADOW_STEP_M: f64 = 0.01;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum PrimKind {
@@ -48,8 +50,11 @@ struct ShadowMap {
     texel_m: f64,
     w: usize,
     h: usize,
-    /// Highest occluder coordinate along `towards_sun`; `-inf` where nothing casts a shadow.
-    occluder: Vec<f32>,
+    /// Coordinate along `towards_sun` of the lowest possible occluder (m).
+    s_base: f64,
+    /// Highest occluder along `towards_sun`, `1 + (s - s_base) / SHADOW_STEP_M` rounded up;
+    /// `0` where nothing casts a shadow. 16 bits keep the map small enough for the caches.
+    occluder: Vec<u16>,
 }
 
 impl ShadowMap {
@@ -64,6 +69,7 @@ impl ShadowMap {
         let e2 = s.cross(&e1);
         let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
         let mut s_max = f64::NEG_INFINITY;
+        let mut s_min = f64::INFINITY;
         let boxes: Vec<[Point3<f64>; 8]> = prims.iter().map(|p| p.cone.box_corners()).collect();
         for corners in &boxes {
             for c in corners {
@@ -71,6 +77,7 @@ impl ShadowMap {
                 lo = [lo[0].min(a), lo[1].min(b)];
                 hi = [hi[0].max(a), hi[1].max(b)];
                 s_max = s_max.max(c.coords.dot(&s));
+                s_min = s_min.min(c.coords.dot(&s));
             }
         }
         if prims.is_empty() {
@@ -79,6 +86,7 @@ impl ShadowMap {
                 e2,
                 towards_sun: s,
                 min: [0.0, 0.0],
+                s_base: 0.0,
                 texel_m: 1.0,
                 w: 0,
                 h: 0,
@@ -91,7 +99,8 @@ impl ShadowMap {
         }
         let w = ((hi[0] - lo[0]) / texel_m).ceil() as usize + 1;
         let h = ((hi[1] - lo[1]) / texel_m).ceil() as usize + 1;
-        let mut occluder = vec![f32::NEG_INFINITY; w * h];
+        let s_base = s_min - 1.0;
+        let mut occluder = vec![0u16; w * h];
         let top = s_max + 1.0;
         let dir = -s;
         for (prim, corners) in prims.iter().zip(&boxes) {
@@ -111,8 +120,9 @@ impl ShadowMap {
                     let a = lo[0] + x as f64 * texel_m;
                     let origin = Point3::from(e1 * a + e2 * b + s * top);
                     if let Some((t, _)) = prim.cone.intersect(&origin, &dir, 0.0, f64::INFINITY) {
+                        let q = (((top - t) - s_base) / SHADOW_STEP_M).ceil() + 1.0;
                         let o = &mut occluder[y * w + x];
-                        *o = o.max((top - t) as f32);
+                        *o = (*o).max(q.clamp(1.0, 65535.0) as u16);
                     }
                 }
             }
@@ -122,6 +132,7 @@ impl ShadowMap {
             e2,
             towards_sun: s,
             min: lo,
+            s_base,
             texel_m,
             w,
             h,
@@ -129,25 +140,27 @@ impl ShadowMap {
         }
     }
 
-    /// Fraction (0..=1) of sun light reaching `p` (2x2 percentage-closer filtering).
+    /// Fraction (0..=1) of sun light reaching `p`.
     #[inline]
     fn light(&self, p: &Point3<f64>) -> f32 {
         if self.w < 2 || self.h < 2 {
             return 1.0;
         }
-        let x = (p.coords.dot(&self.e1) - self.min[0]) / self.texel_m;
-        let y = (p.coords.dot(&self.e2) - self.min[1]) / self.texel_m;
+        let inv = 1.0 / self.texel_m;
+        let x = (p.coords.dot(&self.e1) - self.min[0]) * inv;
+        let y = (p.coords.dot(&self.e2) - self.min[1]) * inv;
         if x < 0.0 || y < 0.0 || x >= (self.w - 1) as f64 || y >= (self.h - 1) as f64 {
             return 1.0;
         }
-        let (ix, iy) = (x as usize, y as usize);
-        let (tx, ty) = ((x - ix as f64) as f32, (y - iy as f64) as f32);
-        let own = (p.coords.dot(&self.towards_sun) + 0.04) as f32;
-        let i = iy * self.w + ix;
-        let lit = |j: usize| if self.occluder[j] > own { 0.0f32 } else { 1.0 };
-        let top = lit(i) + (lit(i + 1) - lit(i)) * tx;
-        let bottom = lit(i + self.w) + (lit(i + self.w + 1) - lit(i + self.w)) * tx;
-        top + (bottom - top) * ty
+        // Nearest texel: one memory access (the map is large and the lookups scattered).
+        let (ix, iy) = ((x + 0.5) as usize, (y + 0.5) as usize);
+        let own =
+            (p.coords.dot(&self.towards_sun) + 0.04 - self.s_base) * (1.0 / SHADOW_STEP_M) + 1.0;
+        if f64::from(self.occluder[iy * self.w + ix]) > own {
+            0.0
+        } else {
+            1.0
+        }
     }
 }
 
@@ -210,30 +223,46 @@ impl RenderBuffers {
     }
 }
 
-/// Linear -> 8-bit sRGB through a 4096-entry table.
+/// Exposed linear radiance -> filmic roll-off `y / (1 + y)`, `y = x (1 + x/4)` -> 8-bit sRGB,
+/// through a two-segment table (fine steps below 1 where the darks are).
 struct Gamma {
-    table: Vec<u8>,
+    low: Vec<u8>,
+    high: Vec<u8>,
 }
+
+const GAMMA_LOW: usize = 4096;
+const GAMMA_HIGH: usize = 1024;
+const GAMMA_HIGH_MAX: f32 = 16.0;
 
 impl Gamma {
     fn new() -> Self {
-        let table = (0..4096)
-            .map(|i| {
-                let x = f64::from(i) / 4095.0;
-                let s = if x <= 0.003_130_8 {
-                    12.92 * x
-                } else {
-                    1.055 * x.powf(1.0 / 2.4) - 0.055
-                };
-                (s * 255.0).round().clamp(0.0, 255.0) as u8
-            })
+        let curve = |x: f64| {
+            let y = x * (1.0 + 0.25 * x);
+            let t = y / (1.0 + y);
+            let s = if t <= 0.003_130_8 {
+                12.92 * t
+            } else {
+                1.055 * t.powf(1.0 / 2.4) - 0.055
+            };
+            (s * 255.0).round().clamp(0.0, 255.0) as u8
+        };
+        let low = (0..GAMMA_LOW)
+            .map(|i| curve(i as f64 / GAMMA_LOW as f64))
             .collect();
-        Self { table }
+        let high = (0..GAMMA_HIGH)
+            .map(|i| curve(1.0 + i as f64 / GAMMA_HIGH as f64 * f64::from(GAMMA_HIGH_MAX - 1.0)))
+            .collect();
+        Self { low, high }
     }
 
     #[inline]
-    fn encode(&self, linear: f32) -> u8 {
-        self.table[(linear.clamp(0.0, 1.0) * 4095.0) as usize]
+    fn encode(&self, x: f32) -> u8 {
+        if x < 1.0 {
+            self.low[(x.max(0.0) * GAMMA_LOW as f32) as usize]
+        } else {
+            let j = (x - 1.0) * (GAMMA_HIGH as f32 / (GAMMA_HIGH_MAX - 1.0));
+            self.high[(j as usize).min(GAMMA_HIGH - 1)]
+        }
     }
 }
 
@@ -315,7 +344,9 @@ impl Renderer {
                 matchability,
             })
             .collect();
-        run_jobs(jobs, self.threads, |mut job| self.render_band(&ctx, &mut job));
+        run_jobs(jobs, self.threads, |mut job| {
+            self.render_band(&ctx, &mut job);
+        });
     }
 
     fn render_band(&self, ctx: &FrameCtx<'_>, job: &mut BandJob<'_>) {
@@ -334,12 +365,21 @@ impl Renderer {
             .filter_map(|(i, r)| r.map(|r| (i, r)))
             .filter(|(_, r)| r[3] >= v0 && r[1] < v0 + rows)
             .collect();
+        // Vignetting 1 - 0.18 r^2, split into row and column parts.
+        let vig_u: Vec<f32> = (0..w)
+            .map(|u| {
+                let nu = (u as f64 - k.cx) / k.cx.max(1.0);
+                (0.18 * nu * nu) as f32
+            })
+            .collect();
         let mut t_best = vec![0.0f64; w];
         let mut hit = vec![HIT_SKY; w];
         let mut surface = vec![ConeSurface::Side; w];
         for r in 0..rows {
             let v = v0 + r;
             let row_dir0 = rot * Vector3::new(-k.cx / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
+            let nv = (v as f64 - k.cy) / k.cy.max(1.0);
+            let vig_row = (1.0 - 0.18 * nv * nv) as f32;
             for u in 0..w {
                 let d = row_dir0 + du * u as f64;
                 if let Some(t) = ctx.world.ground.intersect(&origin, &d, FAR_M) {
@@ -380,7 +420,7 @@ impl Renderer {
                     };
                     // Aerial perspective.
                     let dist = t_best[u] * d.norm();
-                    let haze = (1.0 - (-dist / 220.0).exp()) as f32;
+                    let haze = (dist / (dist + 220.0)) as f32;
                     for (c, hz) in shade.rgb.iter_mut().zip(HAZE_RGB) {
                         *c += (hz - *c) * haze;
                     }
@@ -390,18 +430,13 @@ impl Renderer {
                 job.depth[i] = depth;
                 job.mask[i] = id;
                 job.matchability[i] = (shade.matchability.clamp(0.0, 1.0) * 255.0) as u8;
-                // Exposure, filmic roll-off, vignetting, sensor noise, gamma.
-                let (nu, nv) = (
-                    (u as f64 - k.cx) / k.cx.max(1.0),
-                    (v as f64 - k.cy) / k.cy.max(1.0),
-                );
-                let vignette = (1.0 - 0.18 * (nu * nu + nv * nv)) as f32;
+                // Exposure, vignetting, filmic roll-off + gamma (one table), sensor noise.
+                let gain = ctx.exposure * (vig_row - vig_u[u]);
                 let hsh = mix64(ctx.frame_seed ^ ((v * w + u) as u64).wrapping_mul(0x9E37_79B9));
-                for c in 0..3 {
-                    let x = shade.rgb[c] * ctx.exposure * vignette;
-                    let toned = 1.0 - (-x).exp();
-                    let noise = (((hsh >> (c * 16)) & 0xFFFF) as f32 / 65535.0 - 0.5) * 0.025;
-                    job.rgb[i * 3 + c] = self.gamma.encode(toned + noise);
+                let px = &mut job.rgb[i * 3..i * 3 + 3];
+                for (c, (out, &lin)) in px.iter_mut().zip(&shade.rgb).enumerate() {
+                    let noise = ((hsh >> (c * 16)) & 7) as i16 - 3;
+                    *out = (i16::from(self.gamma.encode(lin * gain)) + noise).clamp(0, 255) as u8;
                 }
             }
         }
@@ -466,14 +501,16 @@ impl Renderer {
         let (x, y) = (p.x, p.y);
         let patch = tex.patches.sample(x * 42.0, y * 42.0);
         let grain = tex.grain.sample_nearest(x * 300.0, y * 300.0);
-        let on_road = ctx.world.road.as_ref().is_some_and(|r| {
-            r.edge_distance_m(x, y) + f64::from(patch - 0.5) * 0.7 < 0.0
-        });
+        let on_road = ctx
+            .world
+            .road
+            .as_ref()
+            .is_some_and(|r| r.edge_distance_m(x, y) + f64::from(patch - 0.5) * 0.7 < 0.0);
         let (albedo, texture) = if on_road {
             let fine = tex.grain.sample(x * 90.0, y * 90.0);
-            let g = 0.62 + 0.55 * grain * fine.mul_add(0.6, 0.4);
-            let tone = 0.85 + 0.3 * patch;
-            ([0.40 * g * tone, 0.38 * g * tone, 0.345 * g * tone], 0.95)
+            let g = 0.5 + 0.8 * grain * fine.mul_add(0.6, 0.4);
+            let tone = 0.8 + 0.4 * patch;
+            ([0.29 * g * tone, 0.275 * g * tone, 0.25 * g * tone], 0.95)
         } else {
             match ctx.world.surface {
                 Surface::Soil => {
@@ -548,7 +585,8 @@ impl Renderer {
                         let wood = [0.50, 0.37, 0.25];
                         let mut a = [0.0f32; 3];
                         for c in 0..3 {
-                            a[c] = (b[c] * g * tone) + (wood[c] * (0.85 + 0.3 * fibre) - b[c] * g * tone) * bare;
+                            a[c] = (b[c] * g * tone)
+                                + (wood[c] * (0.85 + 0.3 * fibre) - b[c] * g * tone) * bare;
                         }
                         (a, 0.85, log.truth.id)
                     }
@@ -565,9 +603,16 @@ impl Renderer {
                             q.dot(&cone.across1) * 300.0 + off,
                             q.dot(&cone.across2) * 300.0,
                         );
-                        let ring = 0.5 + 0.5 * ((rho * 160.0 * std::f64::consts::TAU) as f32 + wobble * 6.0).sin();
+                        let ring = 0.5
+                            + 0.5
+                                * ((rho * 160.0 * std::f64::consts::TAU) as f32 + wobble * 6.0)
+                                    .sin();
                         let e = log.end_rgb;
-                        let heart = if rel < 0.6 { [1.0, 0.72, 0.62] } else { [1.0, 1.0, 1.0] };
+                        let heart = if rel < 0.6 {
+                            [1.0, 0.72, 0.62]
+                        } else {
+                            [1.0, 1.0, 1.0]
+                        };
                         let mut a = [0.0f32; 3];
                         for c in 0..3 {
                             a[c] = e[c] * heart[c] * (0.82 + 0.18 * ring) * (0.9 + 0.2 * wobble);
@@ -587,9 +632,17 @@ impl Renderer {
                 ([0.21 * g, 0.165 * g, 0.13 * g], 0.8, 0)
             }
             PrimKind::Crown => {
-                let g = 0.35 + 1.0 * tex.grain.sample(p.x * 60.0 + p.z * 20.0, p.y * 60.0 + p.z * 20.0);
+                let g = 0.35
+                    + 1.0
+                        * tex
+                            .grain
+                            .sample(p.x * 60.0 + p.z * 20.0, p.y * 60.0 + p.z * 20.0);
                 let tone = 0.7 + 0.6 * tex.patches.sample(p.x * 20.0, p.y * 20.0 + p.z * 9.0);
-                ([0.055 * g * tone, 0.10 * g * tone, 0.045 * g * tone], 0.5, 0)
+                (
+                    [0.055 * g * tone, 0.10 * g * tone, 0.045 * g * tone],
+                    0.5,
+                    0,
+                )
             }
         };
         let (rgb, light) = Self::light(ctx, p, &n, albedo);
@@ -634,23 +687,40 @@ fn screen_rect(
     let (w, h) = (f64::from(k.width), f64::from(k.height));
     let mut lo = [f64::INFINITY; 2];
     let mut hi = [f64::NEG_INFINITY; 2];
-    let mut behind = 0;
-    for c in cone.box_corners() {
-        let pc = camera_from_world * c;
-        if pc.z < NEAR_M {
-            behind += 1;
-            continue;
-        }
-        let (u, v) = (k.fx * pc.x / pc.z + k.cx, k.fy * pc.y / pc.z + k.cy);
+    let corners = cone.box_corners().map(|c| camera_from_world * c);
+    let mut add = |p: &Point3<f64>| {
+        let (u, v) = (k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy);
         lo = [lo[0].min(u), lo[1].min(v)];
         hi = [hi[0].max(u), hi[1].max(v)];
+    };
+    let mut in_front = 0;
+    for c in &corners {
+        if c.z >= NEAR_M {
+            in_front += 1;
+            add(c);
+        }
     }
-    if behind == 8 {
+    if in_front == 0 {
         return None;
     }
-    if behind > 0 {
-        // Straddles the camera plane: be conservative.
-        return Some([0, 0, k.width as usize - 1, k.height as usize - 1]);
+    if in_front < 8 {
+        // Straddles the near plane: the clipped box's outline also has the points where its
+        // 12 edges cross that plane.
+        for i in 0..8usize {
+            for bit in [1usize, 2, 4] {
+                let j = i ^ bit;
+                if j < i {
+                    continue;
+                }
+                let (a, b) = (corners[i], corners[j]);
+                if (a.z >= NEAR_M) != (b.z >= NEAR_M) {
+                    let t = (NEAR_M - a.z) / (b.z - a.z);
+                    let mut p = a + (b - a) * t;
+                    p.z = NEAR_M;
+                    add(&p);
+                }
+            }
+        }
     }
     if hi[0] < 0.0 || hi[1] < 0.0 || lo[0] > w - 1.0 || lo[1] > h - 1.0 {
         return None;

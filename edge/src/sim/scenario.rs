@@ -299,7 +299,9 @@ pub struct Scenario {
 /// Why a scenario could not be loaded.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
-    #[error("unknown scenario `{name}` (built-in: sparse, dense, unorganized; or a .toml/.json file)")]
+    #[error(
+        "unknown scenario `{name}` (built-in: sparse, dense, unorganized; or a .toml/.json file)"
+    )]
     Unknown { name: String },
     #[error("{}: {source}", path.display())]
     Io {
@@ -389,14 +391,17 @@ impl Scenario {
             }
         }
         merge(&mut merged, serde_json::Value::Object(overrides));
-        let scenario: Self = serde_json::from_value(merged).map_err(|e| ScenarioError::Invalid {
-            path: path.to_owned(),
-            message: e.to_string(),
-        })?;
-        scenario.validate().map_err(|message| ScenarioError::Invalid {
-            path: path.to_owned(),
-            message,
-        })?;
+        let scenario: Self =
+            serde_json::from_value(merged).map_err(|e| ScenarioError::Invalid {
+                path: path.to_owned(),
+                message: e.to_string(),
+            })?;
+        scenario
+            .validate()
+            .map_err(|message| ScenarioError::Invalid {
+                path: path.to_owned(),
+                message,
+            })?;
         Ok(scenario)
     }
 
@@ -431,7 +436,9 @@ impl Scenario {
             ("log_sizes.large_diameter_m", s.large_diameter_m),
         ] {
             if !(r[0] > 0.0 && r[1] >= r[0] && r[1].is_finite()) {
-                return Err(format!("{name} must be a range [min, max] with 0 < min <= max"));
+                return Err(format!(
+                    "{name} must be a range [min, max] with 0 < min <= max"
+                ));
             }
         }
         if let LogLayout::Explicit { logs } = &self.logs
@@ -505,7 +512,7 @@ pub fn sparse() -> Scenario {
         },
         log_sizes: LogSizes::default(),
         ground: GroundSpec {
-            amplitude_m: 0.03,
+            amplitude_m: 0.0,
             cell_m: 3.0,
             surface: Surface::Soil,
         },
@@ -654,11 +661,20 @@ mod tests {
             s.validate().unwrap();
         }
         let s = sparse();
-        assert_eq!((s.frames, s.camera.tilt_rad, s.distance_m), (2289, 0.504, 35.154));
+        assert_eq!(
+            (s.frames, s.camera.tilt_rad, s.distance_m),
+            (2289, 0.504, 35.154)
+        );
         let d = dense();
-        assert_eq!((d.frames, d.camera.tilt_rad, d.distance_m), (524, 0.241, 6.893));
+        assert_eq!(
+            (d.frames, d.camera.tilt_rad, d.distance_m),
+            (524, 0.241, 6.893)
+        );
         let u = unorganized();
-        assert_eq!((u.frames, u.camera.tilt_rad, u.distance_m), (2259, 0.346, 288.231));
+        assert_eq!(
+            (u.frames, u.camera.tilt_rad, u.distance_m),
+            (2259, 0.346, 288.231)
+        );
         assert!((u.duration_s - 600.0).abs() < 1e-12);
     }
 
@@ -669,7 +685,10 @@ mod tests {
         assert_eq!(s.name, "mine");
         assert_eq!(s.frames, 10);
         assert!((s.camera.tilt_rad - 0.3).abs() < 1e-12);
-        assert!((s.camera.height_m - 2.0).abs() < 1e-12, "untouched fields keep the base");
+        assert!(
+            (s.camera.height_m - 2.0).abs() < 1e-12,
+            "untouched fields keep the base"
+        );
         assert!(matches!(s.logs, LogLayout::Pile { bottom: 7, .. }));
     }
 

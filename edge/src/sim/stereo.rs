@@ -106,7 +106,8 @@ impl StereoParams {
 ///
 /// `matchability` is 0..=255 per pixel (texture contrast times light, from the renderer).
 /// The result depends only on the inputs and `frame_seed`, never on `threads`.
-#[allow(clippy::too_many_arguments)]
+// One pass over the pixels with the steps in order; splitting it would cost a pass per step.
+#[allow(clippy::too_many_arguments, clippy::too_many_lines)]
 pub fn measure_depth(
     params: &StereoParams,
     intrinsics: &CameraIntrinsics,
@@ -141,6 +142,7 @@ pub fn measure_depth(
     run_jobs(jobs, threads, |(band, rows)| {
         let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(frame_seed, &[0x57E0, band as u64]));
         let mut occluded = vec![false; w];
+        let mut disparity = vec![0.0f64; w];
         for (r, row_out) in rows.chunks_mut(w).enumerate() {
             let v = band * band_rows + r;
             let row = &depth_true_m[v * w..(v + 1) * w];
@@ -150,8 +152,10 @@ pub fn measure_depth(
             for u in (0..w).rev() {
                 let z = f64::from(row[u]);
                 let d = if z > 0.0 { fb / z } else { 0.0 };
+                disparity[u] = d;
                 let u_right = u as f64 - d;
-                occluded[u] = params.occlusion_holes && (u_right < 0.0 || u_right > min_right + 0.5);
+                occluded[u] =
+                    params.occlusion_holes && (u_right < 0.0 || u_right > min_right + 0.5);
                 min_right = min_right.min(u_right);
             }
             for u in 0..w {
@@ -160,8 +164,9 @@ pub fn measure_depth(
                 // Draw every random number for every pixel, so noise does not shift when a
                 // hole appears elsewhere.
                 let n_white: f32 = rng.sample(StandardNormal);
-                let r_fly: f64 = rng.random();
-                let r_drop: f64 = rng.random();
+                let bits: u64 = rng.random();
+                let r_fly = (bits & 0xFFFF_FFFF) as f64 / 4_294_967_296.0;
+                let r_drop = (bits >> 32) as f64 / 4_294_967_296.0;
                 if z <= 0.0 || occluded[u] {
                     row_out[u] = 0.0;
                     continue;
@@ -178,8 +183,12 @@ pub fn measure_depth(
                     ];
                     for j in neighbours.into_iter().flatten() {
                         let zn = f64::from(depth_true_m[j]);
-                        let jump = if zn > 0.0 { (zn - z).abs() / z.min(zn) } else { 0.0 };
-                        if jump > params.discontinuity_rel && jump > best_jump {
+                        // |zn - z| > rel * min(z, zn), without a division.
+                        let jump = (zn - z).abs();
+                        if zn > 0.0
+                            && jump > params.discontinuity_rel * z.min(zn)
+                            && jump > best_jump
+                        {
                             best_jump = jump;
                             other = zn;
                         }
@@ -193,32 +202,48 @@ pub fn measure_depth(
                 // 3. Disparity noise.
                 let bi = (v / block) * bw + u / block;
                 let dn = s_white * n_white + s_block * block_noise[bi];
-                let d = fb / z + f64::from(dn);
+                let d = if other_moved(z, f64::from(depth_true_m[i])) {
+                    fb / z
+                } else {
+                    disparity[u]
+                } + f64::from(dn);
                 if d <= 1e-6 {
                     row_out[u] = 0.0;
                     continue;
                 }
                 let zm = fb / d;
                 // 4. Range limits, low-texture holes, far holes, dropouts.
-                let blob = f64::from(
-                    textures
-                        .patches
-                        .sample(u as f64 * blob_scale + blob_off, v as f64 * blob_scale),
-                );
-                let m = f64::from(matchability[i]) / 255.0;
-                let low_texture = m < params.low_texture_threshold * (0.5 + blob);
-                let far_start = params.far_holes_from_fraction * params.max_range_m;
-                let far = zm > far_start
-                    && (zm - far_start) / (params.max_range_m - far_start).max(1e-6) > 1.0 - blob;
                 let out_of_range = zm < params.min_range_m || zm > params.max_range_m;
-                row_out[u] = if out_of_range || low_texture || far || r_drop < params.dropout_probability {
-                    0.0
-                } else {
-                    zm as f32
+                if out_of_range || r_drop < params.dropout_probability {
+                    row_out[u] = 0.0;
+                    continue;
+                }
+                let m = f64::from(matchability[i]) / 255.0;
+                let far_start = params.far_holes_from_fraction * params.max_range_m;
+                // The blob noise is only needed where a hole is possible.
+                let maybe_low = m < params.low_texture_threshold * 1.5;
+                let maybe_far = zm > far_start;
+                let hole = (maybe_low || maybe_far) && {
+                    let blob = f64::from(
+                        textures
+                            .patches
+                            .sample(u as f64 * blob_scale + blob_off, v as f64 * blob_scale),
+                    );
+                    (maybe_low && m < params.low_texture_threshold * (0.5 + blob))
+                        || (maybe_far
+                            && (zm - far_start) / (params.max_range_m - far_start).max(1e-6)
+                                > 1.0 - blob)
                 };
+                row_out[u] = if hole { 0.0 } else { zm as f32 };
             }
         }
     });
+}
+
+/// Whether the flying-pixel step changed the depth (then its disparity must be recomputed).
+#[inline]
+fn other_moved(z: f64, original: f64) -> bool {
+    z.to_bits() != original.to_bits()
 }
 
 #[cfg(test)]
@@ -257,7 +282,10 @@ mod tests {
             }
         }
         let mean = s / count as f64;
-        ((s2 / count as f64 - mean * mean).sqrt(), count as f64 / (6 * n) as f64)
+        (
+            (s2 / count as f64 - mean * mean).sqrt(),
+            count as f64 / (6 * n) as f64,
+        )
     }
 
     #[test]
@@ -267,7 +295,9 @@ mod tests {
             let model = p.depth_sigma_m(f64::from(z), 530.0);
             let (measured, valid) = measured_sigma(z, &p);
             let rel = (measured - model).abs() / model;
-            println!("z = {z} m: model {model:.4} m, measured {measured:.4} m ({rel:.3}), valid {valid:.3}");
+            println!(
+                "z = {z} m: model {model:.4} m, measured {measured:.4} m ({rel:.3}), valid {valid:.3}"
+            );
             assert!(rel < 0.15, "z = {z}: measured {measured}, model {model}");
             assert!(valid > 0.9);
         }
@@ -290,11 +320,24 @@ mod tests {
             ..StereoParams::default()
         };
         let mut out = vec![0.0f32; w * h];
-        measure_depth(&p, &k, &truth, &vec![255; w * h], &Textures::new(1), 0, 1, &mut out);
+        measure_depth(
+            &p,
+            &k,
+            &truth,
+            &vec![255; w * h],
+            &Textures::new(1),
+            0,
+            1,
+            &mut out,
+        );
         // Disparities: 530*0.12/2 = 31.8 px (near), 7.95 px (far): a 23.85 px shadow.
         let row = &out[100 * w..101 * w];
         assert!(row[300..400].iter().all(|&z| (z - 2.0).abs() < 1e-4));
-        assert!(row[278..300].iter().all(|&z| z == 0.0), "{:?}", &row[270..300]);
+        assert!(
+            row[278..300].iter().all(|&z| z == 0.0),
+            "{:?}",
+            &row[270..300]
+        );
         assert!(row[250..275].iter().all(|&z| (z - 8.0).abs() < 1e-3));
         assert!(row[400..420].iter().all(|&z| (z - 8.0).abs() < 1e-3));
         // The left strip the right camera cannot see (7.95 px at 8 m).
@@ -320,7 +363,16 @@ mod tests {
             ..StereoParams::default()
         };
         let mut out = vec![0.0f32; w * h];
-        measure_depth(&p, &k, &truth, &vec![255; w * h], &Textures::new(1), 0, 2, &mut out);
+        measure_depth(
+            &p,
+            &k,
+            &truth,
+            &vec![255; w * h],
+            &Textures::new(1),
+            0,
+            2,
+            &mut out,
+        );
         for v in 0..h {
             for u in [319, 320] {
                 let z = out[v * w + u];
@@ -337,11 +389,39 @@ mod tests {
         let n = k.pixel_count();
         let p = StereoParams::default();
         let mut out = vec![1.0f32; n];
-        measure_depth(&p, &k, &vec![25.0; n], &vec![255; n], &Textures::new(1), 0, 2, &mut out);
+        // 200 m: even a 10-sigma disparity error stays beyond the 20 m limit.
+        measure_depth(
+            &p,
+            &k,
+            &vec![200.0; n],
+            &vec![255; n],
+            &Textures::new(1),
+            0,
+            2,
+            &mut out,
+        );
         assert!(out.iter().all(|&z| z == 0.0), "beyond max range");
-        measure_depth(&p, &k, &vec![0.2; n], &vec![255; n], &Textures::new(1), 0, 2, &mut out);
+        measure_depth(
+            &p,
+            &k,
+            &vec![0.2; n],
+            &vec![255; n],
+            &Textures::new(1),
+            0,
+            2,
+            &mut out,
+        );
         assert!(out.iter().all(|&z| z == 0.0), "below min range");
-        measure_depth(&p, &k, &vec![3.0; n], &vec![0; n], &Textures::new(1), 0, 2, &mut out);
+        measure_depth(
+            &p,
+            &k,
+            &vec![3.0; n],
+            &vec![0; n],
+            &Textures::new(1),
+            0,
+            2,
+            &mut out,
+        );
         assert!(out.iter().all(|&z| z == 0.0), "no texture");
     }
 

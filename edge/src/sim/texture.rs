@@ -73,9 +73,9 @@ impl NoiseTable {
     /// Bilinear sample at texel coordinates `(x, y)` (wraps around).
     #[inline]
     pub fn sample(&self, x: f64, y: f64) -> f32 {
-        let (fx, fy) = (x.floor(), y.floor());
-        let (tx, ty) = ((x - fx) as f32, (y - fy) as f32);
-        let (ix, iy) = (fx as i64 as usize & MASK, fy as i64 as usize & MASK);
+        let (fx, fy) = (fast_floor(x), fast_floor(y));
+        let (tx, ty) = ((x - fx as f64) as f32, (y - fy as f64) as f32);
+        let (ix, iy) = (fx as usize & MASK, fy as usize & MASK);
         let (ix1, iy1) = ((ix + 1) & MASK, (iy + 1) & MASK);
         let a = self.values[iy * SIZE + ix];
         let b = self.values[iy * SIZE + ix1];
@@ -89,9 +89,16 @@ impl NoiseTable {
     /// Nearest-texel sample (cheaper, for high-frequency grain).
     #[inline]
     pub fn sample_nearest(&self, x: f64, y: f64) -> f32 {
-        let (ix, iy) = (x.floor() as i64 as usize & MASK, y.floor() as i64 as usize & MASK);
+        let (ix, iy) = (fast_floor(x) as usize & MASK, fast_floor(y) as usize & MASK);
         self.values[iy * SIZE + ix]
     }
+}
+
+/// `floor` as an integer without a libm call (the baseline x86-64 target has no `roundsd`).
+#[inline]
+pub fn fast_floor(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x { i - 1 } else { i }
 }
 
 #[inline]

@@ -250,9 +250,14 @@ fn slam_poses(scenario: &Scenario, traj: &Trajectory, seed: u64) -> Vec<Isometry
             let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
             let jitter = Vector3::new(normal(), normal(), normal()) * slam.jitter_m;
             let about_start = Isometry3::from_parts(Translation3::from(start.coords), rot)
-                * Isometry3::from_parts(Translation3::from(-start.coords), UnitQuaternion::identity());
-            Isometry3::from_parts(Translation3::from(e * scale + jitter), UnitQuaternion::identity())
-                * about_start
+                * Isometry3::from_parts(
+                    Translation3::from(-start.coords),
+                    UnitQuaternion::identity(),
+                );
+            Isometry3::from_parts(
+                Translation3::from(e * scale + jitter),
+                UnitQuaternion::identity(),
+            ) * about_start
                 * truth
         })
         .collect()
@@ -265,7 +270,11 @@ mod tests {
 
     #[test]
     fn route_is_driven_with_the_scenario_distance_and_frame_count() {
-        for s in [scenario::sparse(), scenario::dense(), scenario::unorganized()] {
+        for s in [
+            scenario::sparse(),
+            scenario::dense(),
+            scenario::unorganized(),
+        ] {
             let route = RoutePath::new(&s.route);
             let ground = Ground::flat();
             let traj = Trajectory::new(&s, &route, &ground, 1);
@@ -273,7 +282,11 @@ mod tests {
             // Distance along the frames (sum of steps) ~ the scenario's distance.
             let last = traj.driven_m.last().copied().unwrap();
             let step = s.distance_m / s.frames as f64;
-            assert!((last - s.distance_m).abs() < 3.0 * step, "{}: {last}", s.name);
+            assert!(
+                (last - s.distance_m).abs() < 3.0 * step,
+                "{}: {last}",
+                s.name
+            );
             let mut path_len = 0.0;
             for w in traj.world_from_camera_true.windows(2) {
                 path_len += (w[1].translation.vector - w[0].translation.vector).norm();

@@ -14,7 +14,7 @@ use crate::frame::LogTruth;
 #[derive(Clone, Debug)]
 pub struct Ground {
     amplitude_m: f64,
-    cell_m: f64,
+    inv_cell: f64,
     /// Lattice origin (world x, y) and size.
     origin: [f64; 2],
     nx: usize,
@@ -27,7 +27,7 @@ impl Ground {
     pub fn flat() -> Self {
         Self {
             amplitude_m: 0.0,
-            cell_m: 1.0,
+            inv_cell: 1.0,
             origin: [0.0, 0.0],
             nx: 0,
             ny: 0,
@@ -65,7 +65,7 @@ impl Ground {
         }
         Self {
             amplitude_m,
-            cell_m,
+            inv_cell: 1.0 / cell_m,
             origin: [-half_extent_m, -half_extent_m],
             nx: n,
             ny: n,
@@ -83,8 +83,8 @@ impl Ground {
 
     #[inline]
     fn cell(&self, x: f64, y: f64) -> (usize, usize, f64, f64) {
-        let gx = ((x - self.origin[0]) / self.cell_m).clamp(0.0, (self.nx - 1) as f64 - 1e-9);
-        let gy = ((y - self.origin[1]) / self.cell_m).clamp(0.0, (self.ny - 1) as f64 - 1e-9);
+        let gx = ((x - self.origin[0]) * self.inv_cell).clamp(0.0, (self.nx - 1) as f64 - 1e-9);
+        let gy = ((y - self.origin[1]) * self.inv_cell).clamp(0.0, (self.ny - 1) as f64 - 1e-9);
         let (ix, iy) = (gx as usize, gy as usize);
         (ix, iy, gx - ix as f64, gy - iy as f64)
     }
@@ -121,14 +121,17 @@ impl Ground {
             self.heights_m[i + self.nx],
             self.heights_m[i + self.nx + 1],
         );
-        let dx = ((b - a) * (1.0 - ty) + (d - c) * ty) / self.cell_m;
-        let dy = ((c - a) * (1.0 - tx) + (d - b) * tx) / self.cell_m;
+        let dx = ((b - a) * (1.0 - ty) + (d - c) * ty) * self.inv_cell;
+        let dy = ((c - a) * (1.0 - tx) + (d - b) * tx) * self.inv_cell;
         (dx, dy)
     }
 
     /// Upward unit normal at world `(x, y)`.
     #[inline]
     pub fn normal(&self, x: f64, y: f64) -> Vector3<f64> {
+        if self.is_flat() {
+            return Vector3::z();
+        }
         let (gx, gy) = self.gradient(x, y);
         Vector3::new(-gx, -gy, 1.0).normalize()
     }
@@ -149,7 +152,7 @@ impl Ground {
             return None;
         }
         let mut t = -origin.z / dir.z;
-        for _ in 0..4 {
+        for _ in 0..3 {
             let p = origin + dir * t;
             t = (self.height_m(p.x, p.y) - origin.z) / dir.z;
         }
@@ -169,7 +172,16 @@ impl Road {
     /// Signed distance from the road edge (negative on the road).
     #[inline]
     pub fn edge_distance_m(&self, x: f64, y: f64) -> f64 {
-        segment_distance([x, y], self.from, self.to) - self.width_m / 2.0
+        let (a, b) = (self.from, self.to);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let len2 = dx * dx + dy * dy;
+        let t = if len2 > 0.0 {
+            (((x - a[0]) * dx + (y - a[1]) * dy) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let (ex, ey) = (x - a[0] - t * dx, y - a[1] - t * dy);
+        (ex * ex + ey * ey).sqrt() - self.width_m / 2.0
     }
 }
 
@@ -232,7 +244,14 @@ impl World {
         });
         let logs = place_logs(scenario, route, &ground, &mut rng);
         let mut tree_rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, &[0x7EE5]));
-        let trees = place_trees(scenario, route, road.as_ref(), &logs, &ground, &mut tree_rng);
+        let trees = place_trees(
+            scenario,
+            route,
+            road.as_ref(),
+            &logs,
+            &ground,
+            &mut tree_rng,
+        );
         let (az, el) = (scenario.sun.azimuth_rad, scenario.sun.elevation_rad);
         let sun = Sun {
             towards_sun: Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()),
@@ -356,21 +375,22 @@ fn place_logs(
                 offsets.push(acc);
             }
             let shift = acc / 2.0;
-            let mut push = |len: f64, d1: f64, d2: f64, flip: bool, stagger: f64, off: f64, lift| {
-                let mid = [
-                    centre[0] + across[0] * off + c * stagger,
-                    centre[1] + across[1] * off + s * stagger,
-                ];
-                let sign = if flip { -1.0 } else { 1.0 };
-                let (dc, ds) = (sign * c * len / 2.0, sign * s * len / 2.0);
-                placed.push(Placed {
-                    small_xy: [mid[0] + dc, mid[1] + ds],
-                    large_xy: [mid[0] - dc, mid[1] - ds],
-                    lift,
-                    d_small: d1,
-                    d_large: d2,
-                });
-            };
+            let mut push =
+                |len: f64, d1: f64, d2: f64, flip: bool, stagger: f64, off: f64, lift| {
+                    let mid = [
+                        centre[0] + across[0] * off + c * stagger,
+                        centre[1] + across[1] * off + s * stagger,
+                    ];
+                    let sign = if flip { -1.0 } else { 1.0 };
+                    let (dc, ds) = (sign * c * len / 2.0, sign * s * len / 2.0);
+                    placed.push(Placed {
+                        small_xy: [mid[0] + dc, mid[1] + ds],
+                        large_xy: [mid[0] - dc, mid[1] - ds],
+                        lift,
+                        d_small: d1,
+                        d_large: d2,
+                    });
+                };
             for (b, off) in bottom_logs.iter().zip(&offsets) {
                 push(b.0, b.1, b.2, b.3, b.4, off - shift, None);
             }
@@ -424,9 +444,9 @@ fn place_logs(
                     let a = [mid[0] + dc, mid[1] + ds];
                     let b = [mid[0] - dc, mid[1] - ds];
                     let r = d2 / 2.0;
-                    let clear_of_logs = segments.iter().all(|(p, q, rr)| {
-                        segments_distance(a, b, *p, *q) > r + rr + min_gap_m
-                    });
+                    let clear_of_logs = segments
+                        .iter()
+                        .all(|(p, q, rr)| segments_distance(a, b, *p, *q) > r + rr + min_gap_m);
                     let clear_of_route = route.distance_to(a) > 2.0
                         && route.distance_to(b) > 2.0
                         && route.distance_to(mid) > 2.0;
@@ -484,11 +504,7 @@ fn place_logs(
                 large_diameter_m: d2,
             },
             cone,
-            bark_rgb: [
-                (0.20 + red) * tone,
-                0.115 * tone,
-                0.07 * tone,
-            ],
+            bark_rgb: [(0.20 + red) * tone, 0.115 * tone, 0.07 * tone],
             end_rgb: [0.62 * tone.sqrt(), 0.46 * tone.sqrt(), 0.30 * tone.sqrt()],
             texture_offset: rng.random_range(0.0..512.0),
         });
@@ -612,8 +628,10 @@ mod tests {
         let bottom: Vec<&SimLog> = w.logs.iter().take(7).collect();
         for pair in bottom.windows(2) {
             let (a, b) = (pair[0], pair[1]);
-            let gap = f64::midpoint(a.cone.a.y, a.cone.b().y) - f64::midpoint(b.cone.a.y, b.cone.b().y);
-            let r = (a.truth.small_diameter_m + a.truth.large_diameter_m
+            let gap =
+                f64::midpoint(a.cone.a.y, a.cone.b().y) - f64::midpoint(b.cone.a.y, b.cone.b().y);
+            let r = (a.truth.small_diameter_m
+                + a.truth.large_diameter_m
                 + b.truth.small_diameter_m
                 + b.truth.large_diameter_m)
                 / 4.0;
