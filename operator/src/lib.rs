@@ -4,6 +4,8 @@
 //! which subscribes to a site and prints what every machine sends.
 //! The operator never imports the edge: all it knows of it is `loggrip_common::protocol`.
 
+pub mod commander;
+pub mod fleet;
 pub mod router;
 pub mod watch;
 

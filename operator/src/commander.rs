@@ -1,0 +1,281 @@
+//! Commands out, replies in: one operator's side of the command channel.
+//!
+//! [`Commander`] is pure bookkeeping (no network): it stamps each command with the operator's
+//! session epoch and the next sequence number for that machine, remembers the control token the
+//! edge granted, and checks that a reply answers the command it claims to. A retry re-sends the
+//! *same bytes* (same sequence number), so the edge answers it the same way and never executes a
+//! command twice. [`send`] is the thin Zenoh part: one query, a timeout, bounded retries.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use loggrip_common::protocol::keys::{Channel, MachineKeys};
+use loggrip_common::protocol::operator_to_edge::{
+    Action, Command, CommandReply, ControlToken, OperatorHeartbeat, Outcome, RejectReason,
+};
+use loggrip_common::protocol::{self, OperatorId, ProtocolError, Sender, SessionEpoch};
+
+/// A command ready to go, and to go again on retry.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prepared {
+    pub machine: MachineKeys,
+    pub action: Action,
+    pub seq: u64,
+    pub bytes: Vec<u8>,
+}
+
+#[derive(Debug)]
+struct Link {
+    sender: Sender,
+    token: Option<ControlToken>,
+}
+
+/// Why a command got no usable reply.
+#[derive(Debug, thiserror::Error)]
+pub enum CommandError {
+    #[error("{machine}: no reply to {action} (seq {seq}) after {attempts} attempts of {timeout:?}")]
+    NoReply {
+        machine: String,
+        action: &'static str,
+        seq: u64,
+        attempts: u32,
+        timeout: Duration,
+    },
+    #[error("{machine}: reply does not decode: {error}")]
+    BadReply {
+        machine: String,
+        error: ProtocolError,
+    },
+    #[error("{machine}: the command query failed: {detail}")]
+    Query { machine: String, detail: String },
+    #[error("cannot encode the command: {0}")]
+    Encode(#[from] ProtocolError),
+}
+
+/// One operator's command bookkeeping for every machine it talks to.
+#[derive(Debug)]
+pub struct Commander {
+    operator: OperatorId,
+    epoch: SessionEpoch,
+    links: BTreeMap<(String, String), Link>,
+}
+
+impl Commander {
+    pub fn new(operator: OperatorId, epoch: SessionEpoch) -> Self {
+        Self {
+            operator,
+            epoch,
+            links: BTreeMap::new(),
+        }
+    }
+
+    pub fn operator(&self) -> &OperatorId {
+        &self.operator
+    }
+
+    pub fn epoch(&self) -> SessionEpoch {
+        self.epoch
+    }
+
+    fn link(&mut self, machine: &MachineKeys) -> &mut Link {
+        let epoch = self.epoch;
+        self.links
+            .entry((machine.site.to_string(), machine.machine.to_string()))
+            .or_insert_with(|| Link {
+                sender: Sender::new(machine.site.clone(), machine.machine.clone(), epoch),
+                token: None,
+            })
+    }
+
+    /// The control token this operator holds on `machine`, if any.
+    pub fn token(&self, machine: &MachineKeys) -> Option<ControlToken> {
+        self.links
+            .get(&(machine.site.to_string(), machine.machine.to_string()))
+            .and_then(|l| l.token)
+    }
+
+    /// Stamps `action` for `machine`, with the control token if one is held.
+    pub fn prepare(
+        &mut self,
+        machine: &MachineKeys,
+        action: Action,
+        sent_at_ns: i64,
+    ) -> Result<Prepared, ProtocolError> {
+        let operator = self.operator.clone();
+        let link = self.link(machine);
+        let envelope = link.sender.seal(
+            Command {
+                operator,
+                control_token: link.token,
+                action,
+            },
+            sent_at_ns,
+        );
+        Ok(Prepared {
+            machine: machine.clone(),
+            action,
+            seq: envelope.header.seq,
+            bytes: protocol::encode(&envelope)?,
+        })
+    }
+
+    /// A heartbeat for `machine` (only worth sending while holding control).
+    pub fn heartbeat(
+        &mut self,
+        machine: &MachineKeys,
+        sent_at_ns: i64,
+    ) -> Result<Vec<u8>, ProtocolError> {
+        let operator = self.operator.clone();
+        let link = self.link(machine);
+        let body = OperatorHeartbeat {
+            operator,
+            control_token: link.token,
+        };
+        link.sender.encode(body, sent_at_ns)
+    }
+
+    /// Whether `reply` answers `prepared` (same operator epoch and sequence number).
+    pub fn answers(&self, prepared: &Prepared, reply: &CommandReply) -> bool {
+        reply.command_epoch == self.epoch && reply.command_seq == prepared.seq
+    }
+
+    /// Learns from a reply: a granted token is kept; a release, or a refusal that says control
+    /// is gone, forgets it.
+    pub fn on_reply(&mut self, prepared: &Prepared, reply: &CommandReply) {
+        let link = self.link(&prepared.machine);
+        match (&prepared.action, &reply.outcome) {
+            (Action::RequestControl, Outcome::Accepted { control_token, .. }) => {
+                link.token = *control_token;
+            }
+            (Action::ReleaseControl, Outcome::Accepted { .. })
+            | (
+                _,
+                Outcome::Rejected {
+                    reason: RejectReason::NoControl { .. } | RejectReason::StaleEpoch { .. },
+                },
+            ) => link.token = None,
+            _ => {}
+        }
+    }
+}
+
+/// Sends `prepared` as a query on the machine's command key and waits for the matching reply,
+/// re-sending the same bytes up to `attempts` times, `timeout` each.
+pub async fn send(
+    session: &zenoh::Session,
+    commander: &Commander,
+    prepared: &Prepared,
+    timeout: Duration,
+    attempts: u32,
+) -> Result<CommandReply, CommandError> {
+    let key = prepared.machine.key(Channel::Command);
+    let machine = format!("{}/{}", prepared.machine.site, prepared.machine.machine);
+    let qos = Channel::Command.qos();
+    for _ in 0..attempts.max(1) {
+        let replies = session
+            .get(key.clone())
+            .payload(prepared.bytes.clone())
+            .priority(loggrip_net::priority(qos.priority))
+            .congestion_control(loggrip_net::congestion(qos.congestion))
+            .express(qos.express)
+            .timeout(timeout)
+            .await
+            .map_err(|e| CommandError::Query {
+                machine: machine.clone(),
+                detail: e.to_string(),
+            })?;
+        while let Ok(reply) = replies.recv_async().await {
+            let Ok(sample) = reply.result() else { continue };
+            let bytes = sample.payload().to_bytes();
+            let decoded = protocol::decode::<CommandReply>(&bytes).map_err(|error| {
+                CommandError::BadReply {
+                    machine: machine.clone(),
+                    error,
+                }
+            })?;
+            if commander.answers(prepared, &decoded.body) {
+                return Ok(decoded.body);
+            }
+        }
+    }
+    Err(CommandError::NoReply {
+        machine,
+        action: prepared.action.name(),
+        seq: prepared.seq,
+        attempts: attempts.max(1),
+        timeout,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use loggrip_common::protocol::edge_to_operator::Mode;
+    use loggrip_common::protocol::{CandidateId, Envelope};
+
+    fn machine() -> MachineKeys {
+        MachineKeys::new("s".parse().unwrap(), "m".parse().unwrap())
+    }
+
+    fn accepted(c: &Commander, p: &Prepared, token: Option<ControlToken>) -> CommandReply {
+        CommandReply {
+            operator: Some(c.operator().clone()),
+            command_epoch: c.epoch(),
+            command_seq: p.seq,
+            outcome: Outcome::Accepted {
+                mode: Mode::SemiAuto,
+                control_token: token,
+            },
+        }
+    }
+
+    #[test]
+    fn token_is_kept_used_and_dropped() {
+        let mut c = Commander::new("anna@cabin".parse().unwrap(), SessionEpoch(7));
+        let token = ControlToken {
+            edge_epoch: SessionEpoch(99),
+            nonce: 5,
+        };
+        let req = c.prepare(&machine(), Action::RequestControl, 0).unwrap();
+        assert_eq!(req.seq, 1);
+        c.on_reply(&req, &accepted(&c, &req, Some(token)));
+        assert_eq!(c.token(&machine()), Some(token));
+
+        let approve = Action::Approve {
+            candidate: CandidateId(3),
+            edge_epoch: SessionEpoch(99),
+        };
+        let p = c.prepare(&machine(), approve, 0).unwrap();
+        let sent: Envelope<Command> = protocol::decode(&p.bytes).unwrap();
+        assert_eq!(sent.body.control_token, Some(token));
+        assert_eq!((sent.header.epoch, sent.header.seq), (SessionEpoch(7), 2));
+
+        let rejected = CommandReply {
+            outcome: Outcome::Rejected {
+                reason: RejectReason::StaleEpoch {
+                    expected: SessionEpoch(100),
+                    found: SessionEpoch(99),
+                },
+            },
+            ..accepted(&c, &p, None)
+        };
+        c.on_reply(&p, &rejected);
+        assert_eq!(
+            c.token(&machine()),
+            None,
+            "a stale session's token is forgotten"
+        );
+    }
+
+    #[test]
+    fn replies_to_other_commands_are_not_taken() {
+        let mut c = Commander::new("anna@cabin".parse().unwrap(), SessionEpoch(7));
+        let a = c.prepare(&machine(), Action::Hold, 0).unwrap();
+        let b = c.prepare(&machine(), Action::Resume, 0).unwrap();
+        assert!(c.answers(&a, &accepted(&c, &a, None)));
+        assert!(!c.answers(&b, &accepted(&c, &a, None)));
+        let mut other_epoch = accepted(&c, &a, None);
+        other_epoch.command_epoch = SessionEpoch(8);
+        assert!(!c.answers(&a, &other_epoch));
+    }
+}
