@@ -20,7 +20,7 @@ echo "demo: operator listens on $endpoint, edge connects; ${seconds} s"
 watcher=$!
 trap 'kill $watcher 2>/dev/null || true' EXIT
 sleep 1
-"$bin/loggrip-edge" run --site demo --machine forwarder-1 --source standin \
-  --connect "$endpoint" --frames $(( (seconds - 2) * 15 )) --rate-hz 15
+"$bin/loggrip-edge" run --site demo --machine forwarder-1 --source sim:sparse \
+  --connect "$endpoint" --frames $(( (seconds - 2) * 13 ))
 wait $watcher
 echo "demo: done"

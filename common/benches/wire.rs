@@ -6,7 +6,7 @@
 use std::time::Instant;
 
 use loggrip_common::protocol::edge_to_operator::{
-    ConditionsHeld, DetectedLog, Detections, EdgeEvent, EdgeStatus, GraspVerdict, Graspability,
+    DetectedLog, Detections, EdgeEvent, EdgeStatus, GraspClass, GraspConditions, GraspVerdict,
     GripCandidate, GripCandidates, GripMethod, GripUncertainty, Health, LogSummary, Mode, Stage,
     StageLatency,
 };
@@ -70,15 +70,15 @@ fn candidate(k: u64) -> GripCandidate {
         axis_world: [0.6, 0.8, 0.0],
         range_m: 4.2,
         grasp: GraspVerdict {
-            verdict: Graspability::Graspable,
-            conditions: ConditionsHeld {
-                arm_a: true,
-                arm_b: true,
-                opening_c: true,
-                height_d: true,
-                sweep_e: true,
-                roll_f: true,
-                yaw_g: true,
+            verdict: GraspClass::Graspable,
+            conditions: GraspConditions {
+                a_left_arm: true,
+                b_right_arm: true,
+                c_opening: true,
+                d_height: true,
+                e_sweep: true,
+                f_roll: true,
+                g_yaw: true,
             },
             probability: Some(0.93),
         },

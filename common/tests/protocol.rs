@@ -4,7 +4,7 @@
 // Strategy helpers outside #[test] fns unwrap ids built from regexes that only produce valid ids.
 #![allow(clippy::unwrap_used)]
 use loggrip_common::protocol::edge_to_operator::{
-    ConditionsHeld, DetectedLog, Detections, EdgeEvent, EdgeStatus, GraspVerdict, Graspability,
+    DetectedLog, Detections, EdgeEvent, EdgeStatus, GraspClass, GraspConditions, GraspVerdict,
     GripCandidate, GripCandidates, GripMethod, GripUncertainty, Health, LogSummary, Mode, Stage,
     StageLatency,
 };
@@ -216,9 +216,9 @@ fn candidate(id: u64) -> impl Strategy<Value = GripCandidate> {
         0.0..20.0f32,
         (
             prop_oneof![
-                Just(Graspability::Graspable),
-                Just(Graspability::OnBorder),
-                Just(Graspability::Outside)
+                Just(GraspClass::Graspable),
+                Just(GraspClass::OnTheBorder),
+                Just(GraspClass::Outside)
             ],
             prop::array::uniform7(any::<bool>()),
             prop::option::of(0.0..=1.0f32),
@@ -228,7 +228,15 @@ fn candidate(id: u64) -> impl Strategy<Value = GripCandidate> {
     )
         .prop_map(
             move |(track_ids, method, surface, axis_pt, axis, range_m, g, unc, ttl_ms)| {
-                let [arm_a, arm_b, opening_c, height_d, sweep_e, roll_f, yaw_g] = g.1;
+                let [
+                    a_left_arm,
+                    b_right_arm,
+                    c_opening,
+                    d_height,
+                    e_sweep,
+                    f_roll,
+                    g_yaw,
+                ] = g.1;
                 GripCandidate {
                     id: CandidateId(id),
                     track_ids,
@@ -239,14 +247,14 @@ fn candidate(id: u64) -> impl Strategy<Value = GripCandidate> {
                     range_m,
                     grasp: GraspVerdict {
                         verdict: g.0,
-                        conditions: ConditionsHeld {
-                            arm_a,
-                            arm_b,
-                            opening_c,
-                            height_d,
-                            sweep_e,
-                            roll_f,
-                            yaw_g,
+                        conditions: GraspConditions {
+                            a_left_arm,
+                            b_right_arm,
+                            c_opening,
+                            d_height,
+                            e_sweep,
+                            f_roll,
+                            g_yaw,
                         },
                         probability: g.2,
                     },

@@ -7,10 +7,12 @@
 //! [`run`] is the main loop.
 
 pub mod cloud;
+pub mod feed;
 pub mod eval;
 pub mod frame;
 pub mod grip;
 pub mod link;
+pub mod pipeline;
 pub mod recording;
 pub mod run;
 pub mod segment;
@@ -20,8 +22,9 @@ pub mod track;
 
 /// Logs to stderr; `RUST_LOG` overrides the default `info` (zenoh's own chatter at `warn`).
 pub fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
+    });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)

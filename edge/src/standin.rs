@@ -7,7 +7,7 @@
 //! status message.
 
 use loggrip_common::protocol::edge_to_operator::{
-    ConditionsHeld, DetectedLog, Detections, GraspVerdict, Graspability, GripCandidate,
+    DetectedLog, Detections, GraspClass, GraspConditions, GraspVerdict, GripCandidate,
     GripCandidates, GripMethod, LogSummary,
 };
 use loggrip_common::protocol::{BoxPx, CandidateId, Pose, RleMask, TrackId};
@@ -81,15 +81,15 @@ impl StandIn {
                 axis_world: [0.0, 1.0, 0.0],
                 range_m: range_m as f32,
                 grasp: GraspVerdict {
-                    verdict: Graspability::Graspable,
-                    conditions: ConditionsHeld {
-                        arm_a: true,
-                        arm_b: true,
-                        opening_c: true,
-                        height_d: true,
-                        sweep_e: true,
-                        roll_f: true,
-                        yaw_g: true,
+                    verdict: GraspClass::Graspable,
+                    conditions: GraspConditions {
+                        a_left_arm: true,
+                        b_right_arm: true,
+                        c_opening: true,
+                        d_height: true,
+                        e_sweep: true,
+                        f_roll: true,
+                        g_yaw: true,
                     },
                     probability: None,
                 },

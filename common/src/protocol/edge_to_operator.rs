@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::operator_to_edge::RejectReason;
 use super::rle::RleMask;
 use super::types::{BoxPx, CandidateId, OperatorId, Pose, TrackId};
+pub use crate::graspable::{GraspClass, GraspConditions};
 
 /// What the crane may do. The state machine that moves between modes lives in the edge
 /// (docs/safety.md); this is only its name on the wire.
@@ -117,39 +118,14 @@ pub enum GripMethod {
     Fused,
 }
 
-/// The paper's graspable-range conditions (METHOD.md, eq. 1-11) as the edge evaluated them for
-/// its own estimate: `true` = held.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ConditionsHeld {
-    /// A, B: inside both arm circles.
-    pub arm_a: bool,
-    pub arm_b: bool,
-    /// C: within the maximum opening.
-    pub opening_c: bool,
-    /// D: below the maximum gripping height.
-    pub height_d: bool,
-    /// E: inside the polygon the arms sweep.
-    pub sweep_e: bool,
-    /// F: roll within tolerance.
-    pub roll_f: bool,
-    /// G: yaw within tolerance.
-    pub yaw_g: bool,
-}
-
-/// Whether the grapple, placed at the estimate, would close around the log.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Graspability {
-    Graspable,
-    /// Only the upper part of the log is in range.
-    OnBorder,
-    Outside,
-}
-
 /// The graspable verdict for a candidate.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GraspVerdict {
-    pub verdict: Graspability,
-    pub conditions: ConditionsHeld,
+    /// Whether the grapple, placed at the estimate, would close around the log as the edge
+    /// estimated it (METHOD.md; the same classes the evaluation uses against the truth).
+    pub verdict: GraspClass,
+    /// Which of the paper's conditions A..G held at the estimated log centre.
+    pub conditions: GraspConditions,
     /// Probability of a successful grip given the estimate's uncertainty, when the method
     /// knows its uncertainty.
     pub probability: Option<f32>,

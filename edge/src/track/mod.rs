@@ -21,11 +21,9 @@ pub mod kalman;
 use crate::frame::Instance;
 use kalman::{BoxKalman, BoxPx};
 
-/// A track's identity, unique within one tracker's life (from 1).
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
-)]
-pub struct TrackId(pub u64);
+/// A track's identity, unique within one tracker's life (from 1): the protocol's own type, so a
+/// track id travels to the operator unchanged.
+pub use loggrip_common::protocol::TrackId;
 
 /// SORT's parameters.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
