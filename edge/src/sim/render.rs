@@ -152,15 +152,24 @@ impl ShadowMap {
         if x < 0.0 || y < 0.0 || x >= (self.w - 1) as f64 || y >= (self.h - 1) as f64 {
             return 1.0;
         }
-        // Nearest texel: one memory access (the map is large and the lookups scattered).
-        let (ix, iy) = ((x + 0.5) as usize, (y + 0.5) as usize);
+        // 2x2 percentage-closer filtering (soft, unjagged edges); the two rows are two cache
+        // lines at most.
+        let (ix, iy) = (x as usize, y as usize);
+        let (tx, ty) = ((x - ix as f64) as f32, (y - iy as f64) as f32);
         let own =
             (p.coords.dot(&self.towards_sun) + 0.04 - self.s_base) * (1.0 / SHADOW_STEP_M) + 1.0;
-        if f64::from(self.occluder[iy * self.w + ix]) > own {
-            0.0
-        } else {
-            1.0
-        }
+        let i = iy * self.w + ix;
+        let lit = |j: usize| {
+            if f64::from(self.occluder[j]) > own {
+                0.0f32
+            } else {
+                1.0
+            }
+        };
+        let (a, b, c, d) = (lit(i), lit(i + 1), lit(i + self.w), lit(i + self.w + 1));
+        let top = a + (b - a) * tx;
+        let bottom = c + (d - c) * tx;
+        top + (bottom - top) * ty
     }
 }
 
