@@ -16,8 +16,16 @@
 //! - **Graspable**: [`loggrip_common::graspable::judge_estimate`] with the grapple at the estimate.
 //! - [`ErrorAccumulator`] sums an experiment into RMSEs, the maximum axial error and the
 //!   graspable / on-the-border percentages.
+//!
+//! Around the metrics: [`pipeline::evaluate`] runs a source through segmentation, tracking and
+//! every grip method and scores each frame's proposal; [`report`] holds the result (the `--json`
+//! object and the tables); [`methods`] names the methods and segmenters; [`cli`] is
+//! `loggrip-edge eval`. docs/evaluation.md has the figures.
 
 pub mod cli;
+pub mod methods;
+pub mod pipeline;
+pub mod report;
 
 use loggrip_common::graspable::{self, CrossSection, Frustum, Grapple, GraspClass, GraspVerdict};
 use nalgebra::{Point3, Vector3};

@@ -1,0 +1,304 @@
+//! The evaluation loop: every frame of a source through segmentation, SORT and every grip
+//! method, each method's proposal (and, labelled apart, every candidate estimate) scored against
+//! the true logs, the stage times measured.
+//!
+//! Fairness between methods: one loop, so every method sees the same frames, the same
+//! segmenter output and the same tracker answer; only the grip stage differs. The segment and
+//! track times are therefore the same in every method's report.
+//!
+//! What counts as "an estimate" is the paper's: the one proposal per frame (the candidate in the
+//! working range closest to the camera). The all-candidate figures are reported apart
+//! ([`MethodReport::all_candidates`]) and are not comparable with the paper's tables.
+//!
+//! Bad input is counted, never fatal: a frame the source cannot read, a frame the segmenter
+//! rejects, and everything the grip stage skips ([`crate::grip::SkipReason`]) land in `skips`.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::time::Instant;
+
+use indicatif::ProgressBar;
+use loggrip_common::graspable::Grapple;
+
+use super::report::{AccuracyReport, EvalReport, MethodReport, StageTimes, percentile_stat};
+use super::{ErrorAccumulator, estimate_error, true_grips};
+use crate::frame::{LogTruth, Segmenter};
+use crate::grip::{GripEstimate, GripEstimator, SkipCounts, estimate_frame};
+use crate::sim::FrameSource;
+use crate::track::{SortTracker, TrackerConfig};
+
+/// Why an evaluation could not run (bad input *frames* are counted instead, see the module docs).
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(
+        "source `{source_label}` has no ground truth (a recording needs logs.json): nothing to \
+         evaluate against"
+    )]
+    NoTruth { source_label: String },
+    #[error("no grip method to evaluate")]
+    NoMethods,
+    #[error("unknown method `{name}`: expected one of {known}, or `all`")]
+    UnknownMethod { name: String, known: String },
+    #[error("unknown segmenter `{name}`: expected one of {known}")]
+    UnknownSegmenter { name: String, known: String },
+    #[error("the {segmenter} segmenter failed on every frame ({frames}); first error: {first}")]
+    SegmenterFailed {
+        segmenter: String,
+        frames: u64,
+        first: String,
+    },
+    #[error("writing the estimates: {0}")]
+    WriteEstimates(#[source] std::io::Error),
+}
+
+/// Settings of the evaluation that are not the source, segmenter or methods.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EvalConfig {
+    /// The grapple for the graspable / on-the-border judgement.
+    pub grapple: Grapple,
+    pub tracker: TrackerConfig,
+}
+
+/// One estimate as a line of the `--estimates` file (world frame, metres).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EstimateLine {
+    /// Capture time of the frame (s since the source's start).
+    pub t: f64,
+    pub frame: u64,
+    pub method: String,
+    /// SORT track id, `null` for an untracked instance.
+    pub track: Option<u64>,
+    /// The frame's proposal (the one the paper's tables count).
+    pub proposed: bool,
+    /// Grip point on the measured log surface.
+    pub grip_surface: [f64; 3],
+    /// Grip point on the log axis, `null` when the method does not estimate it (the paper's).
+    pub grip_axis: Option<[f64; 3]>,
+    /// Unit log axis.
+    pub axis: [f64; 3],
+}
+
+impl EstimateLine {
+    fn new(frame: &crate::frame::Frame, method: &str, e: &GripEstimate, proposed: bool) -> Self {
+        let p = e.grip_point_in_world;
+        let a = e.axis_in_world;
+        Self {
+            t: frame.stamp_s,
+            frame: frame.index,
+            method: method.to_owned(),
+            track: e.track_id.map(|t| t.0),
+            proposed,
+            grip_surface: [p.x, p.y, p.z],
+            grip_axis: e.axis_point_in_world.map(|q| [q.x, q.y, q.z]),
+            axis: [a.x, a.y, a.z],
+        }
+    }
+}
+
+/// Where the loop reports as it goes.
+pub struct EvalHooks<'a> {
+    /// Advanced by one per frame read (use [`ProgressBar::hidden`] for none).
+    pub progress: &'a ProgressBar,
+    /// Receives every estimate of every method as one JSON line.
+    pub estimates: Option<&'a mut dyn Write>,
+}
+
+/// Evaluation-level skip reasons, beside the grip stage's [`crate::grip::SkipReason`]s.
+pub mod skip {
+    /// The source could not read a frame.
+    pub const SOURCE_ERROR: &str = "source_error";
+    /// The segmenter rejected a frame.
+    pub const SEGMENT_ERROR: &str = "segment_error";
+    /// A proposal that could not be scored (no true log, or a non-finite estimate).
+    pub const UNSCORED_PROPOSAL: &str = "unscored_proposal";
+}
+
+struct MethodState {
+    estimator: Box<dyn GripEstimator>,
+    proposals: ErrorAccumulator,
+    candidates: ErrorAccumulator,
+    grip_ms: Vec<f64>,
+    skips: SkipCounts,
+    frames_with_proposal: u64,
+    unscored: u64,
+}
+
+/// Runs the evaluation over every frame of `source`. `source_label` names the source in the
+/// report. Truth: `source.logs_truth()`, read again each frame (a world may change).
+pub fn evaluate(
+    source_label: &str,
+    source: &mut dyn FrameSource,
+    segmenter: &mut dyn Segmenter,
+    methods: Vec<Box<dyn GripEstimator>>,
+    config: &EvalConfig,
+    hooks: &mut EvalHooks<'_>,
+) -> Result<EvalReport, EvalError> {
+    if methods.is_empty() {
+        return Err(EvalError::NoMethods);
+    }
+    let no_truth = || EvalError::NoTruth {
+        source_label: source_label.to_owned(),
+    };
+    let mut logs: Vec<LogTruth> = source.logs_truth().ok_or_else(no_truth)?;
+    if logs.is_empty() {
+        return Err(no_truth());
+    }
+    let mut truths = true_grips(&logs);
+
+    let mut methods: Vec<MethodState> = methods
+        .into_iter()
+        .map(|estimator| MethodState {
+            estimator,
+            proposals: ErrorAccumulator::default(),
+            candidates: ErrorAccumulator::default(),
+            grip_ms: Vec::new(),
+            skips: SkipCounts::default(),
+            frames_with_proposal: 0,
+            unscored: 0,
+        })
+        .collect();
+    let mut tracker = SortTracker::new(config.tracker);
+    let mut frame_skips: BTreeMap<String, u64> = BTreeMap::new();
+    let (mut source_ms, mut segment_ms, mut track_ms) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut frames, mut segmented) = (0_u64, 0_u64);
+    let mut first_segment_error: Option<String> = None;
+
+    loop {
+        let started = Instant::now();
+        let Some(next) = source.next_frame() else {
+            break;
+        };
+        let frame = match next {
+            Ok(frame) => frame,
+            Err(err) => {
+                tracing::warn!("{source_label}: skipping a frame: {err}");
+                *frame_skips
+                    .entry(skip::SOURCE_ERROR.to_owned())
+                    .or_default() += 1;
+                hooks.progress.inc(1);
+                continue;
+            }
+        };
+        source_ms.push(ms_since(started));
+        frames += 1;
+        hooks.progress.inc(1);
+        if let Some(now) = source.logs_truth()
+            && now != logs
+        {
+            logs = now;
+            truths = true_grips(&logs);
+        }
+
+        let started = Instant::now();
+        let instances = match segmenter.segment(&frame) {
+            Ok(instances) => instances,
+            Err(err) => {
+                tracing::debug!("{source_label}: frame {}: {err}", frame.index);
+                first_segment_error.get_or_insert_with(|| err.to_string());
+                *frame_skips
+                    .entry(skip::SEGMENT_ERROR.to_owned())
+                    .or_default() += 1;
+                continue;
+            }
+        };
+        segment_ms.push(ms_since(started));
+        segmented += 1;
+
+        let started = Instant::now();
+        let tracks = tracker.update(&instances);
+        track_ms.push(ms_since(started));
+
+        for method in &mut methods {
+            let started = Instant::now();
+            let out = estimate_frame(
+                method.estimator.as_mut(),
+                &frame,
+                &instances,
+                &tracks.per_instance,
+            );
+            method.grip_ms.push(ms_since(started));
+            method.skips.merge(&out.skips);
+            for (index, e) in out.estimates.iter().enumerate() {
+                let proposed = out.proposed == Some(index);
+                if let Some(sink) = hooks.estimates.as_mut() {
+                    let line = EstimateLine::new(&frame, method.estimator.name(), e, proposed);
+                    write_line(&mut **sink, &line)?;
+                }
+                if !e.candidate && !proposed {
+                    continue;
+                }
+                let error = estimate_error(
+                    &e.grip_point_in_world,
+                    &e.axis_in_world,
+                    &truths,
+                    &config.grapple,
+                );
+                if let Some(error) = &error {
+                    method.candidates.add(error);
+                }
+                if proposed {
+                    method.frames_with_proposal += 1;
+                    match &error {
+                        Some(error) => method.proposals.add(error),
+                        None => method.unscored += 1,
+                    }
+                }
+            }
+        }
+    }
+
+    if frames > 0 && segmented == 0 {
+        return Err(EvalError::SegmenterFailed {
+            segmenter: segmenter.name().to_owned(),
+            frames,
+            first: first_segment_error.unwrap_or_default(),
+        });
+    }
+    if let Some(sink) = hooks.estimates.as_mut() {
+        sink.flush().map_err(EvalError::WriteEstimates)?;
+    }
+
+    let segment = percentile_stat(&mut segment_ms);
+    let track = percentile_stat(&mut track_ms);
+    let methods = methods
+        .into_iter()
+        .map(|mut m| {
+            let mut skips: BTreeMap<String, u64> = frame_skips.clone();
+            for (reason, n) in m.skips.iter() {
+                skips.insert(reason.name().to_owned(), n);
+            }
+            if m.unscored > 0 {
+                skips.insert(skip::UNSCORED_PROPOSAL.to_owned(), m.unscored);
+            }
+            let report = MethodReport {
+                frames_with_proposal: m.frames_with_proposal,
+                accuracy: AccuracyReport::from(&m.proposals.summary()),
+                stage_ms: StageTimes {
+                    segment,
+                    track,
+                    grip: percentile_stat(&mut m.grip_ms),
+                },
+                skips,
+                all_candidates: AccuracyReport::from(&m.candidates.summary()),
+            };
+            (m.estimator.name().to_owned(), report)
+        })
+        .collect();
+    Ok(EvalReport {
+        source: source_label.to_owned(),
+        segmenter: segmenter.name().to_owned(),
+        frames,
+        source_ms: percentile_stat(&mut source_ms),
+        methods,
+    })
+}
+
+fn ms_since(started: Instant) -> f64 {
+    started.elapsed().as_secs_f64() * 1e3
+}
+
+fn write_line(sink: &mut dyn Write, line: &EstimateLine) -> Result<(), EvalError> {
+    serde_json::to_writer(&mut *sink, line)
+        .map_err(|e| EvalError::WriteEstimates(std::io::Error::other(e)))?;
+    sink.write_all(b"\n").map_err(EvalError::WriteEstimates)
+}
