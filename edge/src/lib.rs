@@ -7,8 +7,8 @@
 //! [`run`] is the main loop.
 
 pub mod cloud;
-pub mod feed;
 pub mod eval;
+pub mod feed;
 pub mod frame;
 pub mod grip;
 pub mod link;
