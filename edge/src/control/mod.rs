@@ -21,7 +21,7 @@
 //!   watchdog and `Hold`/`EStop`/release stop it.
 //!
 //! docs/safety.md has the state diagram, the order of the checks, the action x mode x control
-//! table and the defaults; the tests in this module and `edge/tests/control_props.rs` hold the
+//! table and the defaults; the unit tests (`tests.rs`) and property tests (`props.rs`) hold the
 //! code to it.
 
 mod authority;

@@ -905,7 +905,8 @@ fn sequence() -> impl Strategy<Value = Vec<Step>> {
 proptest! {
     // Failing seeds are kept next to this file (cargo runs tests from the crate root).
     #![proptest_config(ProptestConfig {
-        cases: 512,
+        // 512 by default; `PROPTEST_CASES` raises it (as for every other proptest).
+        cases: std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(512),
         failure_persistence: Some(Box::new(FileFailurePersistence::Direct(
             "src/control/proptest-regressions.txt",
         ))),
