@@ -1,0 +1,345 @@
+//! The evaluation (`loggrip-edge eval`) as a library: a few frames of each simulated experiment
+//! give finite numbers in the issue's JSON shape; the `--estimates` lines recompute the figures;
+//! bad input is counted, never a panic. Run: `cargo test -p loggrip-edge --test eval_pipeline`.
+
+use std::collections::VecDeque;
+
+use indicatif::ProgressBar;
+use loggrip_common::graspable::Grapple;
+use loggrip_edge::eval::cli::{EvalArgs, evaluate_args};
+use loggrip_edge::eval::pipeline::{EstimateLine, EvalConfig, EvalError, EvalHooks, evaluate};
+use loggrip_edge::eval::{ErrorAccumulator, estimate_error, methods, true_grips};
+use loggrip_edge::frame::{CameraIntrinsics, Frame, Instance, LogTruth, SegmentError, Segmenter};
+use loggrip_edge::grip::synthetic;
+use loggrip_edge::sim::{FrameSource, SourceError, SourceOptions, open_source};
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+
+fn args(source: &str, frames: u64) -> EvalArgs {
+    EvalArgs {
+        source: source.to_owned(),
+        frames: Some(frames),
+        method: "all".to_owned(),
+        segmenter: "oracle".to_owned(),
+        seed: None,
+        threads: Some(2),
+        json: true,
+        estimates: None,
+        quiet: true,
+    }
+}
+
+fn assert_finite_numbers(value: &serde_json::Value, path: &str) {
+    match value {
+        serde_json::Value::Number(n) => {
+            assert!(n.as_f64().is_some_and(f64::is_finite), "{path} = {n}");
+        }
+        serde_json::Value::Object(map) => {
+            for (k, v) in map {
+                assert_finite_numbers(v, &format!("{path}.{k}"));
+            }
+        }
+        serde_json::Value::Array(items) => {
+            for (i, v) in items.iter().enumerate() {
+                assert_finite_numbers(v, &format!("{path}[{i}]"));
+            }
+        }
+        serde_json::Value::Null => panic!("{path} is null"),
+        _ => {}
+    }
+}
+
+fn assert_issue_shape(v: &serde_json::Value, source: &str, frames: u64) {
+    assert_eq!(v["source"], source);
+    assert_eq!(v["frames"], frames);
+    let methods = v["methods"].as_object().expect("methods object");
+    assert_eq!(
+        methods.keys().map(String::as_str).collect::<Vec<_>>(),
+        methods::METHODS
+    );
+    for (name, m) in methods {
+        assert!(m["estimates"].is_u64(), "{name}.estimates");
+        for k in ["radial", "axial", "vertical"] {
+            assert!(m["rmse_m"][k].is_f64(), "{name}.rmse_m.{k}");
+        }
+        for k in ["roll", "yaw"] {
+            assert!(m["rmse_rad"][k].is_f64(), "{name}.rmse_rad.{k}");
+        }
+        assert!(m["graspable_pct"].is_f64() && m["on_border_pct"].is_f64());
+        for stage in ["segment", "track", "grip"] {
+            for k in ["median", "p95"] {
+                assert!(m["stage_ms"][stage][k].is_f64(), "{name}.{stage}.{k}");
+            }
+        }
+    }
+    assert_finite_numbers(v, "report");
+}
+
+#[test]
+fn each_experiment_gives_finite_numbers_in_the_issues_shape() {
+    let mut total_estimates = 0;
+    for source in ["sim:sparse", "sim:dense", "sim:unorganized"] {
+        let frames = 6;
+        let report = evaluate_args(&args(source, frames)).expect("eval runs");
+        let v = serde_json::to_value(&report).expect("json");
+        assert_issue_shape(&v, source, frames);
+        let paper = &report.methods["paper"];
+        assert!(
+            paper.stage_ms.segment.median > 0.0,
+            "{source}: segment time"
+        );
+        assert!(paper.stage_ms.grip.p95 >= paper.stage_ms.grip.median);
+        assert!(paper.accuracy.estimates <= frames);
+        assert!(paper.all_candidates.estimates >= paper.accuracy.estimates);
+        total_estimates += paper.accuracy.estimates;
+        assert!(report.to_table().contains("RMSE radial (m)"));
+    }
+    assert!(total_estimates > 0, "no proposal in 3 x 6 frames");
+}
+
+#[test]
+fn estimate_lines_recompute_the_figures() {
+    let path = std::env::temp_dir().join(format!("loggrip-eval-{}.jsonl", std::process::id()));
+    let mut a = args("sim:dense", 8);
+    a.estimates = Some(path.clone());
+    let report = evaluate_args(&a).expect("eval runs");
+    let text = std::fs::read_to_string(&path).expect("estimates file");
+    std::fs::remove_file(&path).ok();
+
+    let lines: Vec<EstimateLine> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect();
+    // The raw keys are the issue's.
+    let first: serde_json::Value =
+        serde_json::from_str(text.lines().next().expect("some estimates")).expect("json");
+    for key in [
+        "t",
+        "frame",
+        "method",
+        "track",
+        "grip_surface",
+        "grip_axis",
+        "axis",
+    ] {
+        assert!(first.get(key).is_some(), "missing {key}");
+    }
+    let paper = &report.methods["paper"];
+    let proposed: Vec<&EstimateLine> = lines.iter().filter(|l| l.proposed).collect();
+    assert_eq!(proposed.len() as u64, paper.frames_with_proposal);
+    assert!(!proposed.is_empty());
+    let mut frames: Vec<u64> = proposed.iter().map(|l| l.frame).collect();
+    frames.dedup();
+    assert_eq!(
+        frames.len(),
+        proposed.len(),
+        "at most one proposal per frame"
+    );
+
+    // Recompute the proposals' RMSEs from the lines and the world's logs.
+    let source = open_source("sim:dense", &SourceOptions::default()).expect("source");
+    let truths = true_grips(&source.logs_truth().expect("truth"));
+    let mut acc = ErrorAccumulator::default();
+    for l in &proposed {
+        assert_eq!(l.method, "paper");
+        assert!(l.grip_axis.is_none(), "the paper method has no axis point");
+        let axis = Vector3::from(l.axis);
+        assert!((axis.norm() - 1.0).abs() < 1e-9);
+        let e = estimate_error(
+            &Point3::from(l.grip_surface),
+            &axis,
+            &truths,
+            &Grapple::default(),
+        )
+        .expect("scored");
+        acc.add(&e);
+    }
+    let s = acc.summary();
+    assert_eq!(s.estimates, paper.accuracy.estimates);
+    assert!((s.rmse_axial_m - paper.accuracy.rmse_m.axial).abs() < 1e-9);
+    assert!((s.rmse_radial_m - paper.accuracy.rmse_m.radial).abs() < 1e-9);
+    assert!((s.rmse_yaw_rad - paper.accuracy.rmse_rad.yaw).abs() < 1e-9);
+    assert!((s.graspable_pct - paper.accuracy.graspable_pct).abs() < 1e-9);
+}
+
+/// Frames of the synthetic 16-log scene, some of them broken on purpose.
+struct BadSource {
+    intrinsics: CameraIntrinsics,
+    logs: Vec<LogTruth>,
+    frames: VecDeque<Result<Frame, SourceError>>,
+}
+
+/// The frame's true instances, plus an empty mask and a one-pixel mask in every frame but the
+/// depthless one (4); fails on frame 8.
+struct BadSegmenter {
+    by_frame: Vec<Vec<Instance>>,
+}
+
+impl FrameSource for BadSource {
+    fn intrinsics(&self) -> CameraIntrinsics {
+        self.intrinsics
+    }
+    fn next_frame(&mut self) -> Option<Result<Frame, SourceError>> {
+        self.frames.pop_front()
+    }
+    fn logs_truth(&self) -> Option<Vec<LogTruth>> {
+        Some(self.logs.clone())
+    }
+    fn frame_rate_hz(&self) -> f64 {
+        5.0
+    }
+    fn len_hint(&self) -> Option<u64> {
+        Some(self.frames.len() as u64)
+    }
+}
+
+impl Segmenter for BadSegmenter {
+    fn name(&self) -> &'static str {
+        "test"
+    }
+    fn segment(&mut self, frame: &Frame) -> Result<Vec<Instance>, SegmentError> {
+        let index = frame.index as usize;
+        if index == 8 {
+            return Err(SegmentError::Backend {
+                frame: frame.index,
+                detail: "broken on purpose".into(),
+            });
+        }
+        let w = frame.intrinsics.width;
+        let mut out = self.by_frame.get(index).cloned().unwrap_or_default();
+        if index == 4 {
+            // The frame without depth: only its true instances, so that the estimator can tell
+            // "no valid depth under any instance" (an empty mask would count as tried).
+            return Ok(out);
+        }
+        out.push(Instance {
+            score: 0.5,
+            pixels: vec![],
+            bbox_px: [10, 10, 30, 20],
+        });
+        let one = (frame.intrinsics.height - 5) * w + w / 2;
+        out.push(Instance::from_pixels(0.5, vec![one], w).expect("one pixel"));
+        Ok(out)
+    }
+}
+
+fn bad_input() -> (BadSource, BadSegmenter) {
+    let mut scene = synthetic::sixteen_logs();
+    scene.intrinsics = CameraIntrinsics {
+        width: 640,
+        height: 360,
+        fx: 350.0,
+        fy: 350.0,
+        cx: 319.5,
+        cy: 179.5,
+    };
+    let mut frames = VecDeque::new();
+    let mut by_frame = Vec::new();
+    for index in 0..10_u64 {
+        scene.world_from_camera =
+            synthetic::camera_pose(Point3::new(0.0, 0.05 * index as f64, 2.0), 0.0, 0.346);
+        let rendered = synthetic::render(&scene, index);
+        let mut frame = rendered.frame;
+        frame.index = index;
+        frame.stamp_s = 0.2 * index as f64;
+        by_frame.push(rendered.instances);
+        match index {
+            // No valid depth anywhere.
+            4 => frame.depth_m.iter_mut().for_each(|d| *d = f32::NAN),
+            // A NaN pose.
+            5 => {
+                frame.world_from_camera = Isometry3::from_parts(
+                    Translation3::new(f64::NAN, 0.0, 2.0),
+                    UnitQuaternion::new_unchecked(Quaternion::new(f64::NAN, 0.0, 0.0, 0.0)),
+                );
+            }
+            _ => {}
+        }
+        if index == 6 {
+            frames.push_back(Err(SourceError::Parse {
+                path: "rgb.txt".into(),
+                line: 7,
+                message: "broken on purpose".into(),
+            }));
+        } else {
+            frames.push_back(Ok(frame));
+        }
+    }
+    let source = BadSource {
+        intrinsics: scene.intrinsics,
+        logs: scene.logs.clone(),
+        frames,
+    };
+    (source, BadSegmenter { by_frame })
+}
+
+#[test]
+fn bad_input_is_counted_never_a_panic() {
+    let (mut source, mut segmenter) = bad_input();
+    let progress = ProgressBar::hidden();
+    let mut lines = Vec::new();
+    let mut hooks = EvalHooks {
+        progress: &progress,
+        estimates: Some(&mut lines),
+    };
+    let report = evaluate(
+        "test",
+        &mut source,
+        &mut segmenter,
+        vec![methods::build_method("paper").expect("paper")],
+        &EvalConfig::default(),
+        &mut hooks,
+    )
+    .expect("eval runs");
+    assert_eq!(report.frames, 9, "the unreadable frame is not a frame");
+    let paper = &report.methods["paper"];
+    let skips = &paper.skips;
+    let count = |k: &str| skips.get(k).copied().unwrap_or(0);
+    assert_eq!(count("source_error"), 1, "{skips:?}");
+    assert_eq!(count("segment_error"), 1, "{skips:?}");
+    assert_eq!(count("bad_pose"), 1, "{skips:?}");
+    assert_eq!(count("no_valid_depth"), 1, "{skips:?}");
+    assert!(count("empty_mask") >= 3, "{skips:?}");
+    assert!(count("too_few_points") >= 3, "{skips:?}");
+    assert!(paper.accuracy.estimates > 0, "the good frames still count");
+    assert_finite_numbers(&serde_json::to_value(&report).expect("json"), "report");
+    assert!(!lines.is_empty());
+}
+
+#[test]
+fn a_source_without_truth_is_an_error() {
+    struct NoTruth(BadSource);
+    impl FrameSource for NoTruth {
+        fn intrinsics(&self) -> CameraIntrinsics {
+            self.0.intrinsics()
+        }
+        fn next_frame(&mut self) -> Option<Result<Frame, SourceError>> {
+            self.0.next_frame()
+        }
+        fn logs_truth(&self) -> Option<Vec<LogTruth>> {
+            None
+        }
+        fn frame_rate_hz(&self) -> f64 {
+            5.0
+        }
+        fn len_hint(&self) -> Option<u64> {
+            None
+        }
+    }
+    let (source, mut segmenter) = bad_input();
+    let progress = ProgressBar::hidden();
+    let mut hooks = EvalHooks {
+        progress: &progress,
+        estimates: None,
+    };
+    let err = evaluate(
+        "DIR",
+        &mut NoTruth(source),
+        &mut segmenter,
+        vec![methods::build_method("paper").expect("paper")],
+        &EvalConfig::default(),
+        &mut hooks,
+    )
+    .expect_err("no truth");
+    assert!(matches!(err, EvalError::NoTruth { .. }));
+    assert!(err.to_string().contains("logs.json"), "{err}");
+}
