@@ -7,6 +7,7 @@
 //! [`run`] is the main loop.
 
 pub mod cloud;
+pub mod control;
 pub mod eval;
 pub mod feed;
 pub mod frame;

@@ -7,6 +7,7 @@ use loggrip_common::protocol::edge_to_operator::{
     Detections, EdgeEvent, EdgeStatus, GripCandidates,
 };
 use loggrip_common::protocol::keys::{Channel, MachineKeys};
+use loggrip_common::protocol::operator_to_edge::CommandReply;
 use loggrip_common::protocol::{Sender, SessionEpoch, WireMessage, unix_now_ns};
 
 /// What the edge publishes on, for one machine.
@@ -78,6 +79,13 @@ impl EdgeLink {
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))
             .with_context(|| format!("publishing on {}", self.keys.key(channel)))
+    }
+
+    /// Seals a command reply as the next message of this edge (it travels as a query reply).
+    pub fn seal_reply(&mut self, reply: CommandReply) -> anyhow::Result<Vec<u8>> {
+        let bytes = self.sender.encode(reply, unix_now_ns())?;
+        self.bytes_sent += bytes.len() as u64;
+        Ok(bytes)
     }
 
     pub async fn status(&mut self, s: EdgeStatus) -> anyhow::Result<()> {

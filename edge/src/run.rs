@@ -1,17 +1,25 @@
-//! `loggrip-edge run`: the edge's main loop. Frames in at the source's rate, messages out over
-//! Zenoh, a heartbeat every second.
+//! `loggrip-edge run`: the edge's main loop and its Zenoh shell.
+//!
+//! Frames come from the pipeline thread ([`crate::feed`]); commands come in on the machine's
+//! command queryable and heartbeats on its heartbeat key; every one of them goes through the
+//! command [`Authority`], whose replies, events and crane directives this loop carries out.
+//! The loop owns no safety logic of its own: it only moves bytes between Zenoh, the authority
+//! and the crane.
 
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use loggrip_common::cli::ZenohArgs;
 use loggrip_common::protocol::edge_to_operator::{
-    EdgeEvent, EdgeStatus, GripMethod, Health, Mode, Stage, StageLatency,
+    EdgeStatus, GripMethod, Health, Stage, StageLatency,
 };
-use loggrip_common::protocol::keys::MachineKeys;
+use loggrip_common::protocol::keys::{Channel, MachineKeys};
 use loggrip_common::protocol::{MachineId, SiteId, unix_now_ns};
 
-use crate::feed::{self, Feed, Pacing};
+use crate::control::{
+    Authority, AuthorityConfig, CraneDirective, EdgeIdentity, Effects, GripResult,
+};
+use crate::feed::{self, Feed, FeedHandle, Pacing};
 use crate::grip::SkipCounts;
 use crate::grip::paper::{PaperConfig, PaperEstimator};
 use crate::link::EdgeLink;
@@ -49,14 +57,82 @@ pub struct RunArgs {
     #[arg(long, value_name = "HZ")]
     pub rate_hz: Option<f64>,
 
+    /// How long one grip takes (the crane's swing, in source time).
+    #[arg(long, default_value_t = 2.0, value_name = "SECONDS")]
+    pub grip_s: f64,
+
+    /// The operator watchdog: while a grip is pending or running, hold when the controlling
+    /// operator's heartbeats stop for this long.
+    #[arg(long, default_value_t = 500, value_name = "MS")]
+    pub watchdog_ms: u64,
+
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
 
 /// Where messages come from.
 enum Producer {
-    StandIn(StandIn, tokio::time::Interval),
-    Pipeline(tokio::sync::mpsc::Receiver<Feed>),
+    /// Synthetic detections; it has no crane, so every grip it is ordered fails at once.
+    StandIn {
+        standin: StandIn,
+        tick: tokio::time::Interval,
+        crane_reports: Vec<Feed>,
+    },
+    Pipeline(FeedHandle),
+}
+
+impl Producer {
+    /// Hands a crane directive to whatever drives the crane.
+    fn steer(&mut self, directive: CraneDirective) {
+        match self {
+            Self::StandIn { crane_reports, .. } => {
+                if let CraneDirective::Grip(order) = directive {
+                    crane_reports.push(Feed::GripFinished {
+                        order,
+                        result: GripResult::Failed {
+                            reason: "the stand-in source has no crane".into(),
+                        },
+                    });
+                }
+            }
+            Self::Pipeline(handle) => {
+                // The channel holds 8 directives and the authority issues at most one grip at a
+                // time, so it is never full; if the thread is gone, the grip is reported failed
+                // when the feed ends.
+                if let Err(e) = handle.crane.try_send(directive) {
+                    tracing::error!("crane directive not delivered: {e}");
+                }
+            }
+        }
+    }
+
+    /// The next item; `None` when the producer is done.
+    async fn next(&mut self, frames: u64, max_frames: Option<u64>) -> Option<Feed> {
+        match self {
+            Self::StandIn {
+                standin,
+                tick,
+                crane_reports,
+            } => {
+                if let Some(report) = crane_reports.pop() {
+                    return Some(report);
+                }
+                if max_frames.is_some_and(|n| frames >= n) {
+                    return None;
+                }
+                tick.tick().await;
+                let (detections, candidates) = standin.frame(frames, unix_now_ns());
+                Some(Feed::Frame(Box::new(FrameOutput {
+                    detections,
+                    candidates,
+                    proposal: None,
+                    times: StageTimes::default(),
+                    skips: SkipCounts::default(),
+                })))
+            }
+            Self::Pipeline(handle) => handle.feed.recv().await,
+        }
+    }
 }
 
 /// Latency samples of one status period, per stage (ms).
@@ -84,7 +160,17 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         let rate_hz = args.rate_hz.unwrap_or(15.0);
         check_rate(rate_hz)?;
         let tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate_hz));
-        return Ok((Producer::StandIn(StandIn::default(), tick), rate_hz));
+        return Ok((
+            Producer::StandIn {
+                standin: StandIn::default(),
+                tick,
+                crane_reports: Vec::new(),
+            },
+            rate_hz,
+        ));
+    }
+    if !(args.grip_s.is_finite() && (0.0..=120.0).contains(&args.grip_s)) {
+        anyhow::bail!("--grip-s {} is outside 0..=120", args.grip_s);
     }
     let options = SourceOptions {
         seed: args.seed,
@@ -104,9 +190,10 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
     let pacing = Pacing {
         rate_hz: Some(rate_hz),
         max_frames: args.frames,
+        grip_duration: Duration::from_secs_f64(args.grip_s),
     };
-    let feed = feed::spawn(source, pipeline, pacing).context("starting the pipeline thread")?;
-    Ok((Producer::Pipeline(feed), rate_hz))
+    let handle = feed::spawn(source, pipeline, pacing).context("starting the pipeline thread")?;
+    Ok((Producer::Pipeline(handle), rate_hz))
 }
 
 fn check_rate(rate_hz: f64) -> anyhow::Result<()> {
@@ -117,15 +204,58 @@ fn check_rate(rate_hz: f64) -> anyhow::Result<()> {
     }
 }
 
+/// Publishes the authority's events and hands its crane directives on.
+async fn carry_out(
+    link: &mut EdgeLink,
+    producer: &mut Producer,
+    effects: Effects,
+) -> anyhow::Result<()> {
+    for event in effects.events {
+        tracing::info!("event: {event:?}");
+        link.event(event).await?;
+    }
+    for directive in effects.crane {
+        tracing::info!("crane: {directive:?}");
+        producer.steer(directive);
+    }
+    Ok(())
+}
+
 /// Runs the edge until the frames are done or Ctrl-C.
+// One select loop over every input reads best in one place.
+#[allow(clippy::too_many_lines)]
 pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     let (mut producer, rate_hz) = open_producer(&args)?;
     let session = loggrip_net::open_session(&args.zenoh).await?;
     let keys = MachineKeys::new(args.site.clone(), args.machine.clone());
     let epoch = loggrip_net::new_epoch();
-    let mut link = EdgeLink::declare(&session, keys, epoch)
+    let mut link = EdgeLink::declare(&session, keys.clone(), epoch)
         .await
         .context("declaring the edge's keys")?;
+    let command_key = keys.key(Channel::Command);
+    let commands = session
+        .declare_queryable(command_key.clone())
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("declaring the command queryable {command_key}"))?;
+    let heartbeat_key = keys.key(Channel::OperatorHeartbeat);
+    let heartbeats = session
+        .declare_subscriber(heartbeat_key.clone())
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("subscribing to {heartbeat_key}"))?;
+    let mut authority = Authority::new(
+        EdgeIdentity {
+            site: keys.site.clone(),
+            machine: keys.machine.clone(),
+            epoch,
+        },
+        AuthorityConfig {
+            watchdog: Duration::from_millis(args.watchdog_ms),
+            ..AuthorityConfig::default()
+        },
+        loggrip_net::new_epoch().0,
+    );
     tracing::info!(
         keys = %link.keys().all(),
         epoch = %link.epoch(),
@@ -133,15 +263,12 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         "edge up; source {} at {rate_hz:.1} Hz",
         args.source
     );
-    link.event(EdgeEvent::ModeChanged {
-        from: Mode::Manual,
-        to: Mode::Manual,
-        by: None,
-    })
-    .await?;
 
     let started = Instant::now();
     let mut status_tick = tokio::time::interval(Duration::from_secs(1));
+    // The watchdog's resolution: a tenth of its period, at most 50 ms.
+    let mut watchdog_tick =
+        tokio::time::interval(Duration::from_millis((args.watchdog_ms / 10).clamp(5, 50)));
     let mut frames: u64 = 0;
     let mut skipped: u64 = 0;
     let mut last_skip: Option<String> = None;
@@ -156,6 +283,28 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 tracing::info!("Ctrl-C: stopping");
                 break;
             }
+            query = commands.recv_async() => {
+                let Ok(query) = query else { break };
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let response = authority.handle_command_bytes(&bytes, Instant::now());
+                let reply = link.seal_reply(response.reply)?;
+                if let Err(e) = query.reply(command_key.clone(), reply).await {
+                    tracing::warn!("command reply not sent: {e}");
+                }
+                carry_out(&mut link, &mut producer, response.effects).await?;
+            }
+            sample = heartbeats.recv_async() => {
+                let Ok(sample) = sample else { break };
+                let response = authority.handle_heartbeat_bytes(&sample.payload().to_bytes(), Instant::now());
+                if let Err(e) = &response.verdict {
+                    tracing::debug!("heartbeat refused: {e}");
+                }
+                carry_out(&mut link, &mut producer, response.effects).await?;
+            }
+            _ = watchdog_tick.tick() => {
+                let effects = authority.tick(Instant::now());
+                carry_out(&mut link, &mut producer, effects).await?;
+            }
             _ = status_tick.tick() => {
                 // The first status goes out at start-up, before a rate can be measured.
                 let period_s = last_status.elapsed().as_secs_f64();
@@ -167,37 +316,52 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 frames_at_last_status = frames;
                 last_status = Instant::now();
                 let mut issues = Vec::new();
-                if matches!(producer, Producer::StandIn(..)) {
+                if matches!(producer, Producer::StandIn { .. }) {
                     issues.push("stand-in source: detections are synthetic".to_owned());
                 }
                 if let Some(reason) = last_skip.take() {
                     issues.push(format!("{skipped} frames skipped so far; last: {reason}"));
                 }
                 let status = EdgeStatus {
-                    mode: Mode::Manual,
+                    mode: authority.mode(),
                     health: if issues.is_empty() { Health::Ok } else { Health::Degraded },
                     issues,
                     frame_rate_hz: fps as f32,
                     stage_latency: samples.drain(),
-                    controller: None,
+                    controller: authority.controller().cloned(),
                     frames_total: frames,
                     uptime_s: started.elapsed().as_secs_f64(),
                     source: args.source.clone(),
                 };
                 link.status(status).await?;
             }
-            next = next_frame(&mut producer, frames, args.frames) => {
+            next = producer.next(frames, args.frames) => {
                 let Some(feed) = next else { break };
+                let now = Instant::now();
                 match feed {
                     Feed::Frame(out) => {
                         let t0 = Instant::now();
                         samples.segment.push(out.times.segment_ms as f32);
                         samples.track.push(out.times.track_ms as f32);
                         samples.grip.push(out.times.grip_ms as f32);
+                        let effects = authority.update_candidates(&out.candidates, now);
                         link.detections(out.detections).await?;
                         link.candidates(out.candidates).await?;
                         samples.publish.push(t0.elapsed().as_secs_f32() * 1e3);
                         frames += 1;
+                        carry_out(&mut link, &mut producer, effects).await?;
+                    }
+                    Feed::GripStarted { order } => {
+                        match authority.grip_started(order.candidate, now) {
+                            Ok(effects) => carry_out(&mut link, &mut producer, effects).await?,
+                            Err(e) => tracing::warn!("crane report: {e}"),
+                        }
+                    }
+                    Feed::GripFinished { order, result } => {
+                        match authority.grip_finished(order.candidate, result, now) {
+                            Ok(effects) => carry_out(&mut link, &mut producer, effects).await?,
+                            Err(e) => tracing::warn!("crane report: {e}"),
+                        }
                     }
                     Feed::Skipped { frame, reason } => {
                         tracing::warn!(?frame, "frame skipped: {reason}");
@@ -217,27 +381,6 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("{e}"))
         .context("closing the zenoh session")?;
     Ok(())
-}
-
-/// The next frame's messages; `None` when the producer is done.
-async fn next_frame(producer: &mut Producer, frames: u64, max_frames: Option<u64>) -> Option<Feed> {
-    match producer {
-        Producer::StandIn(standin, tick) => {
-            if max_frames.is_some_and(|n| frames >= n) {
-                return None;
-            }
-            tick.tick().await;
-            let (detections, candidates) = standin.frame(frames, unix_now_ns());
-            Some(Feed::Frame(Box::new(FrameOutput {
-                detections,
-                candidates,
-                proposal: None,
-                times: StageTimes::default(),
-                skips: SkipCounts::default(),
-            })))
-        }
-        Producer::Pipeline(rx) => rx.recv().await,
-    }
 }
 
 /// Median and 95th percentile of `samples_ms`, which it empties.

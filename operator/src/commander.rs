@@ -136,7 +136,7 @@ impl Commander {
 
     /// Whether `reply` answers `prepared` (same operator epoch and sequence number).
     pub fn answers(&self, prepared: &Prepared, reply: &CommandReply) -> bool {
-        reply.command_epoch == self.epoch && reply.command_seq == prepared.seq
+        answers(self.epoch, prepared, reply)
     }
 
     /// Learns from a reply: a granted token is kept; a release, or a refusal that says control
@@ -159,11 +159,15 @@ impl Commander {
     }
 }
 
+fn answers(operator_epoch: SessionEpoch, prepared: &Prepared, reply: &CommandReply) -> bool {
+    reply.command_epoch == operator_epoch && reply.command_seq == prepared.seq
+}
+
 /// Sends `prepared` as a query on the machine's command key and waits for the matching reply,
 /// re-sending the same bytes up to `attempts` times, `timeout` each.
 pub async fn send(
     session: &zenoh::Session,
-    commander: &Commander,
+    operator_epoch: SessionEpoch,
     prepared: &Prepared,
     timeout: Duration,
     attempts: u32,
@@ -193,7 +197,7 @@ pub async fn send(
                     error,
                 }
             })?;
-            if commander.answers(prepared, &decoded.body) {
+            if answers(operator_epoch, prepared, &decoded.body) {
                 return Ok(decoded.body);
             }
         }

@@ -7,6 +7,7 @@
 pub mod commander;
 pub mod fleet;
 pub mod router;
+pub mod station;
 pub mod watch;
 
 /// Logs to stderr; `RUST_LOG` overrides the default `info` (zenoh's own chatter at `warn`).

@@ -17,6 +17,8 @@ struct Cli {
 enum Command {
     /// Print one line per message from every machine of a site (or of all sites).
     Watch(loggrip_operator::watch::WatchArgs),
+    /// Run a teleoperation station: take control of a machine and approve its grips.
+    Run(loggrip_operator::station::StationArgs),
     /// Run a Zenoh router for edges and operators that connect as clients.
     Router(loggrip_operator::router::RouterArgs),
 }
@@ -40,6 +42,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         .build()?;
     match cli.command {
         Command::Watch(args) => runtime.block_on(loggrip_operator::watch::watch(args))?,
+        Command::Run(args) => {
+            let json = args.json;
+            let summary = runtime.block_on(loggrip_operator::station::run(args))?;
+            if json {
+                println!("{}", serde_json::to_string(&summary)?);
+            } else {
+                println!("{}", loggrip_operator::station::describe(&summary));
+            }
+        }
         Command::Router(args) => runtime.block_on(loggrip_operator::router::route(args))?,
     }
     Ok(ExitCode::SUCCESS)

@@ -181,3 +181,79 @@ fn help_explains_every_command() {
         );
     }
 }
+
+/// The whole loop on the simulated sparse experiment: the station takes control, switches the
+/// edge to semi-auto, approves proposed candidates, and the edge's crane grips. The paper's
+/// method with all detections (false positives on the ground included) does miss some grips;
+/// this test asserts the loop, not the method's accuracy (that is `loggrip-edge eval`'s job).
+#[test]
+fn a_station_takes_control_and_the_crane_grips_on_approval() {
+    let port = free_port();
+    let mut station = Command::new(bin("loggrip-operator"));
+    station.args([
+        "run",
+        "--site",
+        "it",
+        "--machine",
+        "loop-1",
+        "--policy",
+        "auto-approve",
+        "--json",
+        "--listen",
+        &endpoint(port),
+    ]);
+    let station = Proc::spawn("loggrip-operator run", station);
+    std::thread::sleep(Duration::from_millis(800));
+    let mut edge = Command::new(bin("loggrip-edge"));
+    edge.args([
+        "run",
+        "--site",
+        "it",
+        "--machine",
+        "loop-1",
+        "--source",
+        "sim:sparse",
+        "--frames",
+        "200",
+        "--grip-s",
+        "1",
+        "--connect",
+        &endpoint(port),
+    ]);
+    let edge_out = Proc::spawn("loggrip-edge run", edge).wait_with_deadline(Duration::from_mins(4));
+    let edge_log = String::from_utf8_lossy(&edge_out.stderr);
+    assert!(edge_out.status.success(), "edge failed:\n{edge_log}");
+    let out = station.wait_with_deadline(Duration::from_mins(1));
+    let station_log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "station failed:\n{station_log}");
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "summary is not JSON ({e}):\n{}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    });
+    assert!(
+        edge_log.contains("ControlChanged"),
+        "control was never granted:\n{edge_log}"
+    );
+    assert!(
+        edge_log.contains("to: SemiAuto"),
+        "never semi-auto:\n{edge_log}"
+    );
+    let approvals = summary["approvals_sent"].as_u64().unwrap();
+    let grips =
+        summary["logs_loaded"].as_u64().unwrap() + summary["grips_failed"].as_u64().unwrap();
+    assert!(
+        approvals >= 1,
+        "no approval in 200 frames: {summary}\n{station_log}"
+    );
+    assert!(grips >= 1, "no grip ended: {summary}\n{edge_log}");
+    // Every grip started on the edge was approved by the station: never more grips than approvals.
+    let started = edge_log.matches("GripStarted").count() as u64;
+    assert!(
+        started <= approvals,
+        "{started} grips for {approvals} approvals:\n{edge_log}"
+    );
+    assert_eq!(summary["commands_rejected"], 0, "{summary}\n{edge_log}");
+    assert_eq!(summary["samples_refused"], 0, "{summary}");
+}
