@@ -20,12 +20,14 @@ use std::time::Instant;
 use indicatif::ProgressBar;
 use loggrip_common::graspable::Grapple;
 
-use super::report::{AccuracyReport, EvalReport, MethodReport, StageTimes, percentile_stat};
-use super::{ErrorAccumulator, estimate_error, true_grips};
-use crate::frame::{LogTruth, Segmenter};
+use super::report::{
+    AccuracyReport, EvalReport, MethodReport, StageMs, StageTimes, percentile_stat,
+};
+use super::{ErrorAccumulator, TruthGrip, estimate_error, true_grips};
+use crate::frame::{Frame, Instance, LogTruth, Segmenter};
 use crate::grip::{GripEstimate, GripEstimator, SkipCounts, estimate_frame};
 use crate::sim::FrameSource;
-use crate::track::{SortTracker, TrackerConfig};
+use crate::track::{SortTracker, TrackedInstance, TrackerConfig};
 
 /// Why an evaluation could not run (bad input *frames* are counted instead, see the module docs).
 #[derive(Debug, thiserror::Error)]
@@ -79,7 +81,7 @@ pub struct EstimateLine {
 }
 
 impl EstimateLine {
-    fn new(frame: &crate::frame::Frame, method: &str, e: &GripEstimate, proposed: bool) -> Self {
+    fn new(frame: &Frame, method: &str, e: &GripEstimate, proposed: bool) -> Self {
         let p = e.grip_point_in_world;
         let a = e.axis_in_world;
         Self {
@@ -123,6 +125,91 @@ struct MethodState {
     unscored: u64,
 }
 
+impl MethodState {
+    fn new(estimator: Box<dyn GripEstimator>) -> Self {
+        Self {
+            estimator,
+            proposals: ErrorAccumulator::default(),
+            candidates: ErrorAccumulator::default(),
+            grip_ms: Vec::new(),
+            skips: SkipCounts::default(),
+            frames_with_proposal: 0,
+            unscored: 0,
+        }
+    }
+
+    /// The grip stage of one frame: estimate, write the lines, score the proposal and the
+    /// candidates.
+    fn run_frame(
+        &mut self,
+        frame: &Frame,
+        instances: &[Instance],
+        tracks: &[Option<TrackedInstance>],
+        truths: &[TruthGrip],
+        config: &EvalConfig,
+        hooks: &mut EvalHooks<'_>,
+    ) -> Result<(), EvalError> {
+        let started = Instant::now();
+        let out = estimate_frame(self.estimator.as_mut(), frame, instances, tracks);
+        self.grip_ms.push(ms_since(started));
+        self.skips.merge(&out.skips);
+        for (index, e) in out.estimates.iter().enumerate() {
+            let proposed = out.proposed == Some(index);
+            if let Some(sink) = hooks.estimates.as_mut() {
+                let line = EstimateLine::new(frame, self.estimator.name(), e, proposed);
+                write_line(&mut **sink, &line)?;
+            }
+            if !e.candidate && !proposed {
+                continue;
+            }
+            let error = estimate_error(
+                &e.grip_point_in_world,
+                &e.axis_in_world,
+                truths,
+                &config.grapple,
+            );
+            if let Some(error) = &error {
+                self.candidates.add(error);
+            }
+            if proposed {
+                self.frames_with_proposal += 1;
+                match &error {
+                    Some(error) => self.proposals.add(error),
+                    None => self.unscored += 1,
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn into_report(
+        mut self,
+        frame_skips: &BTreeMap<String, u64>,
+        segment: StageMs,
+        track: StageMs,
+    ) -> (String, MethodReport) {
+        let mut skips = frame_skips.clone();
+        for (reason, n) in self.skips.iter() {
+            skips.insert(reason.name().to_owned(), n);
+        }
+        if self.unscored > 0 {
+            skips.insert(skip::UNSCORED_PROPOSAL.to_owned(), self.unscored);
+        }
+        let report = MethodReport {
+            frames_with_proposal: self.frames_with_proposal,
+            accuracy: AccuracyReport::from(&self.proposals.summary()),
+            stage_ms: StageTimes {
+                segment,
+                track,
+                grip: percentile_stat(&mut self.grip_ms),
+            },
+            skips,
+            all_candidates: AccuracyReport::from(&self.candidates.summary()),
+        };
+        (self.estimator.name().to_owned(), report)
+    }
+}
+
 /// Runs the evaluation over every frame of `source`. `source_label` names the source in the
 /// report. Truth: `source.logs_truth()`, read again each frame (a world may change).
 pub fn evaluate(
@@ -145,18 +232,7 @@ pub fn evaluate(
     }
     let mut truths = true_grips(&logs);
 
-    let mut methods: Vec<MethodState> = methods
-        .into_iter()
-        .map(|estimator| MethodState {
-            estimator,
-            proposals: ErrorAccumulator::default(),
-            candidates: ErrorAccumulator::default(),
-            grip_ms: Vec::new(),
-            skips: SkipCounts::default(),
-            frames_with_proposal: 0,
-            unscored: 0,
-        })
-        .collect();
+    let mut methods: Vec<MethodState> = methods.into_iter().map(MethodState::new).collect();
     let mut tracker = SortTracker::new(config.tracker);
     let mut frame_skips: BTreeMap<String, u64> = BTreeMap::new();
     let (mut source_ms, mut segment_ms, mut track_ms) = (Vec::new(), Vec::new(), Vec::new());
@@ -209,41 +285,14 @@ pub fn evaluate(
         track_ms.push(ms_since(started));
 
         for method in &mut methods {
-            let started = Instant::now();
-            let out = estimate_frame(
-                method.estimator.as_mut(),
+            method.run_frame(
                 &frame,
                 &instances,
                 &tracks.per_instance,
-            );
-            method.grip_ms.push(ms_since(started));
-            method.skips.merge(&out.skips);
-            for (index, e) in out.estimates.iter().enumerate() {
-                let proposed = out.proposed == Some(index);
-                if let Some(sink) = hooks.estimates.as_mut() {
-                    let line = EstimateLine::new(&frame, method.estimator.name(), e, proposed);
-                    write_line(&mut **sink, &line)?;
-                }
-                if !e.candidate && !proposed {
-                    continue;
-                }
-                let error = estimate_error(
-                    &e.grip_point_in_world,
-                    &e.axis_in_world,
-                    &truths,
-                    &config.grapple,
-                );
-                if let Some(error) = &error {
-                    method.candidates.add(error);
-                }
-                if proposed {
-                    method.frames_with_proposal += 1;
-                    match &error {
-                        Some(error) => method.proposals.add(error),
-                        None => method.unscored += 1,
-                    }
-                }
-            }
+                &truths,
+                config,
+                hooks,
+            )?;
         }
     }
 
@@ -262,27 +311,7 @@ pub fn evaluate(
     let track = percentile_stat(&mut track_ms);
     let methods = methods
         .into_iter()
-        .map(|mut m| {
-            let mut skips: BTreeMap<String, u64> = frame_skips.clone();
-            for (reason, n) in m.skips.iter() {
-                skips.insert(reason.name().to_owned(), n);
-            }
-            if m.unscored > 0 {
-                skips.insert(skip::UNSCORED_PROPOSAL.to_owned(), m.unscored);
-            }
-            let report = MethodReport {
-                frames_with_proposal: m.frames_with_proposal,
-                accuracy: AccuracyReport::from(&m.proposals.summary()),
-                stage_ms: StageTimes {
-                    segment,
-                    track,
-                    grip: percentile_stat(&mut m.grip_ms),
-                },
-                skips,
-                all_candidates: AccuracyReport::from(&m.candidates.summary()),
-            };
-            (m.estimator.name().to_owned(), report)
-        })
+        .map(|m| m.into_report(&frame_skips, segment, track))
         .collect();
     Ok(EvalReport {
         source: source_label.to_owned(),

@@ -254,20 +254,7 @@ impl EvalReport {
             None,
             "on the border (%)",
         ));
-        let stage = |label: &str, f: &dyn Fn(&MethodReport) -> StageMs| {
-            let mut row = vec![label.to_owned()];
-            row.extend(self.methods.values().map(|m| {
-                let s = f(m);
-                format!("{:.1} / {:.1}", s.median, s.p95)
-            }));
-            if paper.is_some() {
-                row.push("-".to_owned());
-            }
-            row
-        };
-        rows.push(stage("segment ms (median / p95)", &|m| m.stage_ms.segment));
-        rows.push(stage("track ms (median / p95)", &|m| m.stage_ms.track));
-        rows.push(stage("grip ms (median / p95)", &|m| m.stage_ms.grip));
+        self.push_stage_rows(&mut rows, paper.is_some());
 
         let mut out = String::new();
         let _ = writeln!(
@@ -283,6 +270,28 @@ impl EvalReport {
                  + tracking, 35 ms grip estimation)"
             );
         }
+        self.push_method_notes(&mut out);
+        out
+    }
+
+    fn push_stage_rows(&self, rows: &mut Vec<Vec<String>>, with_paper: bool) {
+        let stage = |label: &str, f: &dyn Fn(&MethodReport) -> StageMs| {
+            let mut row = vec![label.to_owned()];
+            row.extend(self.methods.values().map(|m| {
+                let s = f(m);
+                format!("{:.2} / {:.2}", s.median, s.p95)
+            }));
+            if with_paper {
+                row.push("-".to_owned());
+            }
+            row
+        };
+        rows.push(stage("segment ms (median / p95)", &|m| m.stage_ms.segment));
+        rows.push(stage("track ms (median / p95)", &|m| m.stage_ms.track));
+        rows.push(stage("grip ms (median / p95)", &|m| m.stage_ms.grip));
+    }
+
+    fn push_method_notes(&self, out: &mut String) {
         for (name, m) in &self.methods {
             let a = &m.all_candidates;
             let _ = writeln!(
@@ -310,7 +319,6 @@ impl EvalReport {
                 }
             );
         }
-        out
     }
 }
 
