@@ -420,7 +420,12 @@ impl Frustum {
 /// both radii are zero.
 pub fn frustum_centroid_from_small_end_m(length_m: f64, r_small_m: f64, r_large_m: f64) -> f64 {
     let (r1, r2) = (r_small_m, r_large_m);
-    length_m * (r1 * r1 + 2.0 * r1 * r2 + 3.0 * r2 * r2) / (4.0 * (r1 * r1 + r1 * r2 + r2 * r2))
+    let den = 4.0 * (r1 * r1 + r1 * r2 + r2 * r2);
+    if den <= 0.0 {
+        // A degenerate log of zero radius: its centre is the middle of its axis.
+        return length_m / 2.0;
+    }
+    length_m * (r1 * r1 + 2.0 * r1 * r2 + 3.0 * r2 * r2) / den
 }
 
 /// World up with its component along `axis` (unit) removed, normalised; `None` when `axis` is

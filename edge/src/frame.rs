@@ -85,6 +85,18 @@ pub struct LogTruth {
     pub large_diameter_m: f64,
 }
 
+impl LogTruth {
+    /// The log as `loggrip_common::graspable` describes it (radii from the diameters).
+    pub fn frustum(&self) -> loggrip_common::graspable::Frustum {
+        loggrip_common::graspable::Frustum {
+            small_end: self.small_end,
+            large_end: self.large_end,
+            small_radius_m: self.small_diameter_m / 2.0,
+            large_radius_m: self.large_diameter_m / 2.0,
+        }
+    }
+}
+
 /// One object instance found by a segmenter.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Instance {

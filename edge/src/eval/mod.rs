@@ -2,7 +2,7 @@
 //! (METHOD.md, "Ground truth and evaluation"). Pure functions; the `eval` command loops over a
 //! source and feeds them.
 //!
-//! - **Truth**: each log is a truncated cone ([`frustum_of`]); its true grip point is on the top
+//! - **Truth**: each log is a truncated cone ([`LogTruth::frustum`]); its true grip point is on the top
 //!   surface above the centre of gravity ([`loggrip_common::graspable::Frustum::true_grip_point`]).
 //!   Each estimate is compared with the true grip point *nearest to it* ([`nearest_truth`]).
 //! - **Log frame** ([`LogFrame`]): `axial` along the log (small to large end), `radial`
@@ -31,16 +31,6 @@ use loggrip_common::graspable::{self, CrossSection, Frustum, Grapple, GraspClass
 use nalgebra::{Point3, Vector3};
 
 use crate::frame::LogTruth;
-
-/// The truncated cone of a true log.
-pub fn frustum_of(log: &LogTruth) -> Frustum {
-    Frustum {
-        small_end: log.small_end,
-        large_end: log.large_end,
-        small_radius_m: log.small_diameter_m / 2.0,
-        large_radius_m: log.large_diameter_m / 2.0,
-    }
-}
 
 /// A log's evaluation frame (world-frame unit vectors).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -88,7 +78,7 @@ pub fn true_grips(logs: &[LogTruth]) -> Vec<TruthGrip> {
     logs.iter()
         .enumerate()
         .filter_map(|(log_index, log)| {
-            let frustum = frustum_of(log);
+            let frustum = log.frustum();
             Some(TruthGrip {
                 log_index,
                 log_id: log.id,

@@ -8,7 +8,7 @@
 //! station must lie on the log, give or take half the arm width: a grapple closing beyond a log's
 //! end holds nothing (the paper's verdict ignores this; a crane cannot).
 
-use loggrip_common::graspable::{self, Frustum, Grapple, GraspClass};
+use loggrip_common::graspable::{self, Grapple, GraspClass};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use super::world::World;
@@ -86,21 +86,11 @@ pub struct GripReport {
     pub logs_left: usize,
 }
 
-/// A log as `loggrip_common::graspable` describes it.
-pub fn frustum(log: &LogTruth) -> Frustum {
-    Frustum {
-        small_end: log.small_end,
-        large_end: log.large_end,
-        small_radius_m: log.small_diameter_m / 2.0,
-        large_radius_m: log.large_diameter_m / 2.0,
-    }
-}
-
 /// `loggrip_common::graspable`'s verdict is `Graspable` and the grip station lies on the log
 /// (within half the arm width beyond an end).
 pub fn default_grasp_test(target: &GripTarget, log: &LogTruth) -> bool {
     let grapple = Grapple::default();
-    let f = frustum(log);
+    let f = log.frustum();
     let Some(section) = graspable::cross_section_in_grapple(&target.world_from_grapple_pose(), &f)
     else {
         return false;
@@ -159,7 +149,7 @@ fn axis_distance(p: &Point3<f64>, log: &LogTruth) -> f64 {
 
 /// The paper's true grip point: on the log's top surface above its centre of gravity.
 pub fn true_grip_point(log: &LogTruth) -> Option<Point3<f64>> {
-    frustum(log).true_grip_point()
+    log.frustum().true_grip_point()
 }
 
 #[cfg(test)]

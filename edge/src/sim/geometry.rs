@@ -186,16 +186,9 @@ impl TruncatedCone {
     }
 }
 
-/// Distance from the small end, along the axis, of a frustum's centre of gravity (uniform
-/// density): `l (r1^2 + 2 r1 r2 + 3 r2^2) / (4 (r1^2 + r1 r2 + r2^2))`, METHOD.md.
-pub fn frustum_centroid_from_small_end_m(length_m: f64, r_small_m: f64, r_large_m: f64) -> f64 {
-    let (r1, r2) = (r_small_m, r_large_m);
-    let den = 4.0 * (r1 * r1 + r1 * r2 + r2 * r2);
-    if den <= 0.0 {
-        return length_m / 2.0;
-    }
-    length_m * (r1 * r1 + 2.0 * r1 * r2 + 3.0 * r2 * r2) / den
-}
+/// The frustum centre-of-gravity formula (METHOD.md) lives with the graspable range in
+/// `loggrip_common`; the simulator uses that one.
+pub use loggrip_common::graspable::frustum_centroid_from_small_end_m;
 
 /// splitmix64: a fast, well-mixed 64-bit hash, used to derive seeds and per-pixel noise.
 #[inline]
