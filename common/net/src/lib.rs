@@ -140,6 +140,8 @@ mod tests {
         );
     }
 
+    /// A hostile or careless config file asks for multicast scouting; the built config must
+    /// still have it off. (No session is opened here: nothing is sent anywhere.)
     #[test]
     fn config_file_cannot_turn_multicast_on() {
         let dir = std::env::temp_dir().join(format!("loggrip-net-{}", std::process::id()));
