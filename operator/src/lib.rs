@@ -7,6 +7,7 @@
 pub mod commander;
 pub mod fleet;
 pub mod router;
+pub mod send;
 pub mod station;
 pub mod watch;
 

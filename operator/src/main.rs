@@ -19,6 +19,9 @@ enum Command {
     Watch(loggrip_operator::watch::WatchArgs),
     /// Run a teleoperation station: take control of a machine and approve its grips.
     Run(loggrip_operator::station::StationArgs),
+    /// Send one command to a machine and print its reply (e.g. `send estop`: any operator may
+    /// stop any machine at any time).
+    Send(loggrip_operator::send::SendArgs),
     /// Run a Zenoh router for edges and operators that connect as clients.
     Router(loggrip_operator::router::RouterArgs),
 }
@@ -49,6 +52,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
                 println!("{}", loggrip_operator::station::describe(&summary));
+            }
+        }
+        Command::Send(args) => {
+            let reply = runtime.block_on(loggrip_operator::send::send(&args))?;
+            if args.json {
+                println!("{}", serde_json::to_string(&reply)?);
+            } else {
+                println!("{}", loggrip_operator::send::describe(&reply));
             }
         }
         Command::Router(args) => runtime.block_on(loggrip_operator::router::route(args))?,

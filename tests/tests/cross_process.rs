@@ -1,5 +1,8 @@
 //! Real `loggrip-edge` and `loggrip-operator` processes talking over Zenoh on loopback.
 
+// Helpers of this test binary unwrap like the tests themselves.
+#![allow(clippy::unwrap_used)]
+
 use std::collections::BTreeSet;
 use std::process::Command;
 use std::time::Duration;
@@ -256,4 +259,184 @@ fn a_station_takes_control_and_the_crane_grips_on_approval() {
     );
     assert_eq!(summary["commands_rejected"], 0, "{summary}\n{edge_log}");
     assert_eq!(summary["samples_refused"], 0, "{summary}");
+}
+
+/// Starts a router on a free port and returns it with its endpoint.
+fn router() -> (Proc, String) {
+    let port = free_port();
+    let mut cmd = Command::new(bin("loggrip-operator"));
+    cmd.args(["router", "--listen", &endpoint(port)]);
+    let proc = Proc::spawn("loggrip-operator router", cmd);
+    std::thread::sleep(Duration::from_millis(800));
+    (proc, endpoint(port))
+}
+
+/// Starts an edge on `sim:sparse` whose stderr lines arrive, with their arrival time, on the
+/// returned channel.
+fn streaming_edge(
+    machine: &str,
+    connect: &str,
+    extra: &[&str],
+) -> (
+    std::process::Child,
+    std::sync::mpsc::Receiver<(std::time::Instant, String)>,
+) {
+    use std::io::BufRead as _;
+    let mut child = Command::new(bin("loggrip-edge"))
+        .args([
+            "run",
+            "--site",
+            "it",
+            "--machine",
+            machine,
+            "--source",
+            "sim:sparse",
+        ])
+        .args(["--mode", "client", "--connect", connect])
+        .args(extra)
+        .env("RUST_LOG", "info,zenoh=warn,zenoh_transport=warn")
+        .env("NO_COLOR", "1")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::sync_channel(10_000);
+    std::thread::Builder::new()
+        .name("edge-stderr".into())
+        .spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines() {
+                let Ok(line) = line else { break };
+                if tx.send((std::time::Instant::now(), line)).is_err() {
+                    break;
+                }
+            }
+        })
+        .unwrap();
+    (child, rx)
+}
+
+/// Waits for an edge log line containing `needle`; panics with what was seen after `limit`.
+fn wait_for_line(
+    rx: &std::sync::mpsc::Receiver<(std::time::Instant, String)>,
+    needle: &str,
+    limit: Duration,
+    seen: &mut Vec<String>,
+) -> std::time::Instant {
+    let start = std::time::Instant::now();
+    while start.elapsed() < limit {
+        if let Ok((at, line)) = rx.recv_timeout(Duration::from_millis(100)) {
+            seen.push(line.clone());
+            if line.contains(needle) {
+                return at;
+            }
+        }
+    }
+    panic!(
+        "no edge line with {needle:?} within {limit:?}:\n{}",
+        seen.join("\n")
+    );
+}
+
+fn station(machine: &str, connect: &str) -> Proc {
+    let mut cmd = Command::new(bin("loggrip-operator"));
+    cmd.args([
+        "run",
+        "--site",
+        "it",
+        "--machine",
+        machine,
+        "--policy",
+        "auto-approve",
+    ])
+    .args([
+        "--operator",
+        "anna@cabin",
+        "--mode",
+        "client",
+        "--connect",
+        connect,
+    ]);
+    Proc::spawn("loggrip-operator run", cmd)
+}
+
+#[test]
+fn an_estop_from_a_second_operator_latches() {
+    let (_router, ep) = router();
+    let _station = station("estop-1", &ep);
+    let (mut edge, lines) = streaming_edge("estop-1", &ep, &["--frames", "400"]);
+    let mut seen = Vec::new();
+    wait_for_line(&lines, "to: SemiAuto", Duration::from_mins(2), &mut seen);
+    let out = Command::new(bin("loggrip-operator"))
+        .args([
+            "send",
+            "estop",
+            "--json",
+            "--operator",
+            "bob@office",
+            "--site",
+            "it",
+        ])
+        .args(["--machine", "estop-1", "--mode", "client", "--connect", &ep])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let reply: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(reply["outcome"]["Accepted"]["mode"], "EStop", "{reply}");
+    wait_for_line(
+        &lines,
+        "to: EStop, by: Some(OperatorId(\"bob@office\"))",
+        Duration::from_secs(10),
+        &mut seen,
+    );
+    // Latched: for the next 3 s nothing starts a grip, whatever the station approves, and a
+    // grip that was under way was stopped.
+    let until = std::time::Instant::now() + Duration::from_secs(3);
+    while std::time::Instant::now() < until {
+        if let Ok((_, line)) = lines.recv_timeout(Duration::from_millis(100)) {
+            assert!(
+                !line.contains("GripStarted"),
+                "a grip started after the e-stop: {line}"
+            );
+            assert!(
+                !line.contains("to: SemiAuto"),
+                "the e-stop did not latch: {line}"
+            );
+        }
+    }
+    let _ = edge.kill();
+    let _ = edge.wait();
+}
+
+#[test]
+fn killing_the_operator_mid_grip_holds_the_edge_within_the_watchdog() {
+    let (_router, ep) = router();
+    let station = station("wd-1", &ep);
+    // A long grip, so that the station dies while it runs.
+    let (mut edge, lines) = streaming_edge(
+        "wd-1",
+        &ep,
+        &["--frames", "600", "--grip-s", "8", "--watchdog-ms", "500"],
+    );
+    let mut seen = Vec::new();
+    wait_for_line(&lines, "GripStarted", Duration::from_mins(3), &mut seen);
+    let killed_at = std::time::Instant::now();
+    drop(station); // kill -9: no release, no goodbye
+    let hold_at = wait_for_line(&lines, "to: Hold", Duration::from_secs(10), &mut seen);
+    let after_kill_ms = hold_at.saturating_duration_since(killed_at).as_millis();
+    println!("edge in hold {after_kill_ms} ms after the operator was killed (watchdog 500 ms)");
+    // 500 ms after the last heartbeat (sent every 100 ms) plus one 50 ms watchdog tick, with
+    // room for a loaded CI machine.
+    assert!(
+        after_kill_ms <= 1500,
+        "hold came {after_kill_ms} ms after the kill:\n{}",
+        seen.join("\n")
+    );
+    wait_for_line(&lines, "GripFailed", Duration::from_secs(5), &mut seen);
+    let _ = edge.kill();
+    let _ = edge.wait();
 }
