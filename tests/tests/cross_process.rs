@@ -84,13 +84,11 @@ fn check_watch_output(stdout: &[u8], machine: &str) {
     );
 }
 
-#[test]
-fn edge_and_operator_talk_peer_to_peer_on_loopback() {
-    let port = free_port();
-    let watch = watcher(&["--listen", &endpoint(port), "--duration-s", "7"]);
+/// Starts a watcher, then an edge on the stand-in, and checks what the watcher saw of it.
+fn watch_one_edge_run(machine: &str, watch_args: &[&str], edge_args: &[&str]) {
+    let watch = watcher(&[watch_args, &["--duration-s", "7"]].concat());
     std::thread::sleep(Duration::from_millis(800));
-    let edge = edge("peer-1", &["--connect", &endpoint(port)]);
-    let edge_out = edge.wait_with_deadline(Duration::from_secs(30));
+    let edge_out = edge(machine, edge_args).wait_with_deadline(Duration::from_secs(30));
     assert!(
         edge_out.status.success(),
         "edge failed: {}",
@@ -102,42 +100,20 @@ fn edge_and_operator_talk_peer_to_peer_on_loopback() {
         "watch failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    check_watch_output(&out.stdout, "peer-1");
+    check_watch_output(&out.stdout, machine);
+}
+
+#[test]
+fn edge_and_operator_talk_peer_to_peer_on_loopback() {
+    let ep = endpoint(free_port());
+    watch_one_edge_run("peer-1", &["--listen", &ep], &["--connect", &ep]);
 }
 
 #[test]
 fn edge_and_operator_talk_through_a_router_as_clients() {
-    let port = free_port();
-    let mut router = Command::new(bin("loggrip-operator"));
-    router.args(["router", "--listen", &endpoint(port)]);
-    let _router = Proc::spawn("loggrip-operator router", router);
-    std::thread::sleep(Duration::from_millis(800));
-    let watch = watcher(&[
-        "--mode",
-        "client",
-        "--connect",
-        &endpoint(port),
-        "--duration-s",
-        "7",
-    ]);
-    std::thread::sleep(Duration::from_millis(800));
-    let edge = edge(
-        "client-1",
-        &["--mode", "client", "--connect", &endpoint(port)],
-    );
-    let edge_out = edge.wait_with_deadline(Duration::from_secs(30));
-    assert!(
-        edge_out.status.success(),
-        "edge failed: {}",
-        String::from_utf8_lossy(&edge_out.stderr)
-    );
-    let out = watch.wait_with_deadline(Duration::from_secs(30));
-    assert!(
-        out.status.success(),
-        "watch failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    check_watch_output(&out.stdout, "client-1");
+    let (_router, ep) = router();
+    let client = ["--mode", "client", "--connect", &ep];
+    watch_one_edge_run("client-1", &client, &client);
 }
 
 #[test]
