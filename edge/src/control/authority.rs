@@ -399,7 +399,13 @@ impl Authority {
         let key: SessionKey = (cmd.operator.clone(), header.epoch);
         let refusal = match self.replay.check(&key, header.seq) {
             SeqCheck::Fresh => None,
-            SeqCheck::Replayed(Some((previous, answer))) if previous == *cmd => return answer,
+            // A retry (the reply was lost): the same answer, nothing executed again.
+            SeqCheck::Replayed(Some(previous))
+                if previous.command == *cmd
+                    && now.saturating_duration_since(previous.at) <= self.config.retry_window =>
+            {
+                return previous.reply;
+            }
             SeqCheck::Replayed(_) => Some(RejectReason::Replayed { seq: header.seq }),
             SeqCheck::OutOfOrder { newest_seq } => Some(RejectReason::OutOfOrder {
                 seq: header.seq,

@@ -35,6 +35,10 @@ pub struct AuthorityConfig {
     pub candidate_retention: Duration,
     /// Most candidates kept (the oldest are dropped first).
     pub max_candidates: usize,
+    /// How long after its first receipt a command retried with the same bytes and sequence
+    /// number gets the stored reply; later it is a replay and refused as `Replayed`. Covers the
+    /// operator's retries (3 attempts, 1 s apart by default).
+    pub retry_window: Duration,
     /// Most operator sessions (operator id, operator epoch) whose replay windows are kept; the
     /// least recently used is dropped first, never the one that holds control.
     pub max_operator_sessions: usize,
@@ -50,6 +54,7 @@ impl Default for AuthorityConfig {
             supersede_angle_rad: 10_f64.to_radians(),
             candidate_retention: Duration::from_secs(10),
             max_candidates: 4096,
+            retry_window: Duration::from_secs(5),
             max_operator_sessions: 256,
         }
     }

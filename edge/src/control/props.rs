@@ -217,6 +217,7 @@ pub(super) struct Stats {
     pub accepted: usize,
     pub reasons: HashMap<&'static str, usize>,
     pub retries: usize,
+    pub stale_copies: usize,
     pub estops: usize,
     pub watchdog_stops: usize,
     pub steps: usize,
@@ -252,7 +253,8 @@ struct Harness {
     history: Vec<Vec<Vec<u8>>>,
     last_heartbeat: Vec<Option<Vec<u8>>>,
     /// Every decodable command the edge was given, by (operator, epoch, seq).
-    seen: HashMap<(SessionKey, u64), (Command, CommandReply)>,
+    /// Every (session, seq) answered: the command, the reply and when.
+    seen: HashMap<(SessionKey, u64), (Command, CommandReply, Instant)>,
     /// Highest sequence number per session the edge recorded (its reply was not a refusal
     /// by the replay window).
     newest_recorded: HashMap<SessionKey, u64>,
@@ -554,10 +556,15 @@ impl Harness {
         let addressed = env.header.site == self.auth.identity().site
             && env.header.machine == self.auth.identity().machine;
         let previous = self.seen.get(&key).cloned();
-        let is_retry = previous.as_ref().is_some_and(|(c, _)| *c == env.body);
+        let retry_window = self.auth.config().retry_window;
+        let is_retry = previous.as_ref().is_some_and(|(c, _, at)| {
+            *c == env.body && self.now.saturating_duration_since(*at) <= retry_window
+        });
+        // The same bytes after the retry period: a replay from a capture.
+        let stale_copy = !is_retry && previous.as_ref().is_some_and(|(c, _, _)| *c == env.body);
 
         // (d) a retry within the window gets the identical reply and does nothing.
-        if let Some((_, first_reply)) = previous.as_ref().filter(|_| is_retry) {
+        if let Some((_, first_reply, _)) = previous.as_ref().filter(|_| is_retry) {
             let newest = self.newest_recorded.get(&session).copied().unwrap_or(0);
             let first_recorded = !matches!(
                 first_reply.outcome,
@@ -694,8 +701,24 @@ impl Harness {
                 self.life.insert(session.clone(), self.now);
             }
         }
+        // (f) a captured command sent again after the retry period is refused (EStop excepted:
+        // it always stops).
+        if stale_copy && addressed && env.body.action != Action::EStop {
+            self.stats.stale_copies += 1;
+            prop_assert!(
+                matches!(
+                    r.reply.outcome,
+                    Outcome::Rejected {
+                        reason: RejectReason::Replayed { .. } | RejectReason::OutOfOrder { .. }
+                    }
+                ),
+                "a stale copy answered {:?}",
+                r.reply.outcome
+            );
+        }
         if previous.is_none() {
-            self.seen.insert(key, (env.body.clone(), r.reply.clone()));
+            self.seen
+                .insert(key, (env.body.clone(), r.reply.clone(), self.now));
         }
         if recorded {
             let e = self.newest_recorded.entry(session).or_default();
@@ -955,6 +978,7 @@ fn random_sequences_cover_the_interesting_paths() {
         total.orders += s.orders;
         total.accepted += s.accepted;
         total.retries += s.retries;
+        total.stale_copies += s.stale_copies;
         total.estops += s.estops;
         total.watchdog_stops += s.watchdog_stops;
         total.steps += s.steps;
@@ -965,16 +989,18 @@ fn random_sequences_cover_the_interesting_paths() {
     let mut reasons: Vec<_> = total.reasons.iter().collect();
     reasons.sort();
     println!(
-        "300 sequences, {} steps: {} orders, {} accepted, {} retries checked, {} EStops, {} watchdog stops; rejections {reasons:?}",
+        "300 sequences, {} steps: {} orders, {} accepted, {} retries checked, {} stale copies refused, {} EStops, {} watchdog stops; rejections {reasons:?}",
         total.steps,
         total.orders,
         total.accepted,
         total.retries,
+        total.stale_copies,
         total.estops,
         total.watchdog_stops
     );
     assert!(total.orders >= 50, "{total:?}");
     assert!(total.retries >= 50, "{total:?}");
+    assert!(total.stale_copies >= 5, "{total:?}");
     assert!(total.watchdog_stops >= 5, "{total:?}");
     for reason in [
         "Malformed",

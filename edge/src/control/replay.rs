@@ -1,10 +1,13 @@
 //! Replay protection: per operator session (operator id, operator epoch) a sliding window of
 //! the sequence numbers seen, and the reply given to each of them.
 //!
-//! The reply cache covers exactly the window, so every command retried within the window gets
-//! the identical stored reply and is never executed twice. A *different* command under a
-//! sequence number already seen is a replay (or forgery) and refused as `Replayed`; a sequence
-//! number below the window is refused as `OutOfOrder`.
+//! The reply cache covers exactly the window. A command retried with the same sequence number
+//! (the reply was lost) gets the identical stored reply and is never executed twice, as long as
+//! it comes within the retry period of the first receipt (the authority's
+//! `AuthorityConfig::retry_window`, on the edge's clock). The same bytes later, a *different*
+//! command under a sequence number already seen, are a replay (a capture sent again, or a
+//! forgery) and refused as `Replayed`; a sequence number below the window is refused as
+//! `OutOfOrder`.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -18,14 +21,23 @@ pub const REPLAY_WINDOW: u64 = 64;
 /// One operator session: the operator's id and the epoch its envelopes carry.
 pub type SessionKey = (OperatorId, SessionEpoch);
 
+/// A command as first received and the reply it got.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Answered {
+    pub command: Command,
+    pub reply: CommandReply,
+    /// When it was first received (edge clock).
+    pub at: Instant,
+}
+
 /// What the window says about a sequence number.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SeqCheck {
     /// Never seen: process it, then [`ReplayGuard::record`] the reply.
     Fresh,
-    /// Seen before: the command and the reply given then (`None` cannot happen for a number
-    /// marked seen, but is handled as a plain replay).
-    Replayed(Option<(Command, CommandReply)>),
+    /// Seen before: the command, the reply given then and when it was received (`None` cannot
+    /// happen for a number marked seen, but is handled as a plain replay).
+    Replayed(Option<Answered>),
     /// Older than the window.
     OutOfOrder { newest_seq: u64 },
 }
@@ -36,7 +48,7 @@ struct Window {
     newest_seq: u64,
     /// Bit `i` set: `newest_seq - i` was recorded.
     seen: u64,
-    replies: HashMap<u64, (Command, CommandReply)>,
+    replies: HashMap<u64, Answered>,
     last_used: Instant,
 }
 
@@ -67,7 +79,7 @@ impl Window {
         }
     }
 
-    fn record(&mut self, seq: u64, command: Command, reply: CommandReply) {
+    fn record(&mut self, seq: u64, answered: Answered) {
         if seq > self.newest_seq {
             let shift = seq - self.newest_seq;
             self.seen = if shift >= REPLAY_WINDOW {
@@ -86,7 +98,7 @@ impl Window {
             }
             self.seen |= 1 << back;
         }
-        self.replies.insert(seq, (command, reply));
+        self.replies.insert(seq, answered);
     }
 }
 
@@ -139,7 +151,14 @@ impl ReplayGuard {
             .entry(key.clone())
             .or_insert_with(|| Window::new(now));
         window.last_used = now;
-        window.record(seq, command, reply);
+        window.record(
+            seq,
+            Answered {
+                command,
+                reply,
+                at: now,
+            },
+        );
     }
 
     /// Number of sessions whose windows are kept.
@@ -161,8 +180,12 @@ mod tests {
         }
     }
 
-    fn entry(seq: u64) -> (Command, CommandReply) {
-        (command(), reply(seq))
+    fn entry(seq: u64, at: Instant) -> Answered {
+        Answered {
+            command: command(),
+            reply: reply(seq),
+            at,
+        }
     }
 
     fn reply(seq: u64) -> CommandReply {
@@ -188,10 +211,10 @@ mod tests {
         for seq in [5, 3, 100, 37, 99] {
             assert_eq!(g.check(&k, seq), SeqCheck::Fresh, "seq {seq}");
             g.record(&k, seq, command(), reply(seq), now, None);
-            assert_eq!(g.check(&k, seq), SeqCheck::Replayed(Some(entry(seq))));
+            assert_eq!(g.check(&k, seq), SeqCheck::Replayed(Some(entry(seq, now))));
         }
         // 37 is exactly 63 behind 100: still in the window; 36 is not.
-        assert_eq!(g.check(&k, 37), SeqCheck::Replayed(Some(entry(37))));
+        assert_eq!(g.check(&k, 37), SeqCheck::Replayed(Some(entry(37, now))));
         assert_eq!(g.check(&k, 36), SeqCheck::OutOfOrder { newest_seq: 100 });
         assert_eq!(g.check(&k, 3), SeqCheck::OutOfOrder { newest_seq: 100 });
         assert_eq!(g.check(&k, 50), SeqCheck::Fresh);
@@ -212,7 +235,11 @@ mod tests {
             g.record(&key(name), 1, command(), reply(1), now, Some(&pinned));
         }
         assert_eq!(g.sessions(), 2);
-        assert_eq!(g.check(&pinned, 1), SeqCheck::Replayed(Some(entry(1))));
-        assert_eq!(g.check(&key("d"), 1), SeqCheck::Replayed(Some(entry(1))));
+        assert_eq!(g.check(&pinned, 1), SeqCheck::Replayed(Some(entry(1, t0))));
+        let d_at = t0 + std::time::Duration::from_millis(4);
+        assert_eq!(
+            g.check(&key("d"), 1),
+            SeqCheck::Replayed(Some(entry(1, d_at)))
+        );
     }
 }

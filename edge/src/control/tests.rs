@@ -522,6 +522,26 @@ fn a_retry_gets_the_identical_reply_and_is_not_executed_twice() {
 }
 
 #[test]
+fn a_captured_command_sent_again_after_the_retry_period_is_refused() {
+    let (mut rig, mut anna) = Rig::ready();
+    let bytes = anna.command(approve(1));
+    assert!(rig.send(&bytes).effects.order().is_some());
+    rig.auth
+        .grip_finished(CandidateId(1), GripResult::Done { logs_lifted: 1 }, rig.now)
+        .unwrap();
+    // Within the retry period the copy is a retry: the stored reply, nothing done.
+    rig.advance_ms(4_900);
+    let retry = rig.send(&bytes);
+    assert!(matches!(retry.reply.outcome, Outcome::Accepted { .. }));
+    assert!(retry.effects.order().is_none());
+    // After it, the same bytes are a replay from a capture.
+    rig.advance_ms(200);
+    let replay = rig.send(&bytes);
+    assert_eq!(rejected(&replay), RejectReason::Replayed { seq: anna.seq });
+    assert!(replay.effects.order().is_none());
+}
+
+#[test]
 fn another_command_under_a_used_sequence_number_is_replayed() {
     let (mut rig, mut anna) = Rig::ready();
     accepted(&rig.act(&mut anna, Action::Select { track: TrackId(1) }));
