@@ -10,7 +10,8 @@
 //! - **Mask boundary noise**: each mask is dilated or eroded by a random bias and its boundary
 //!   wobbles (a box-filtered mask thresholded with coherent noise).
 //! - **False positives**: log-shaped strips on the ground, preferring road-like (grey, bright)
-//!   pixels, with low scores. Each is anchored in the world (unprojected with the frame's
+//!   pixels, at a rate per second of capture time. Most score low (below the 0.4 the paper
+//!   suggests as a threshold), a tenth are confident ghosts that pass it. Each is anchored in the world (unprojected with the frame's
 //!   depth and pose) and lives for several frames, so a tracker can confirm it, as the paper's
 //!   road misdetections were.
 //! - **Partial logs at the image border** come as they are in the truth mask (cut), and are
@@ -48,15 +49,20 @@ pub struct DetectorErrorModel {
     pub boundary_noise_px: f64,
     /// Instances smaller than this are dropped.
     pub min_pixels: u32,
-    /// Mean number of new false positives per frame (Poisson).
-    pub false_positives_per_frame: f64,
-    /// Mean lifetime of a false positive (frames).
-    pub false_positive_lifetime_frames: f64,
+    /// Mean number of new false positives per second of capture time (Poisson; per second,
+    /// not per frame, so a faster camera does not see more ghosts).
+    pub false_positives_per_s: f64,
+    /// Mean lifetime of a false positive (s, exponential).
+    pub false_positive_lifetime_s: f64,
     /// Probability that a new false positive goes on the most road-like candidate pixel.
     pub road_preference: f64,
-    /// Score ranges (uniform) of true detections and false positives.
+    /// Score ranges (uniform) of true detections and of ordinary false positives.
     pub true_score: [f32; 2],
     pub false_positive_score: [f32; 2],
+    /// Share of false positives the detector is confident about, and their score range: the
+    /// ghosts a score threshold does not remove.
+    pub confident_false_positive_probability: f64,
+    pub confident_false_positive_score: [f32; 2],
     pub seed: u64,
 }
 
@@ -71,11 +77,13 @@ impl Default for DetectorErrorModel {
             boundary_bias_px: [-2.0, 3.0],
             boundary_noise_px: 2.0,
             min_pixels: 80,
-            false_positives_per_frame: 0.35,
-            false_positive_lifetime_frames: 15.0,
+            false_positives_per_s: 0.4,
+            false_positive_lifetime_s: 1.5,
             road_preference: 0.8,
             true_score: [0.45, 0.98],
-            false_positive_score: [0.05, 0.45],
+            false_positive_score: [0.05, 0.36],
+            confident_false_positive_probability: 0.1,
+            confident_false_positive_score: [0.4, 0.6],
             seed: 0,
         }
     }
@@ -93,11 +101,13 @@ impl DetectorErrorModel {
             boundary_bias_px: [0.0, 0.0],
             boundary_noise_px: 0.0,
             min_pixels: 1,
-            false_positives_per_frame: 0.0,
-            false_positive_lifetime_frames: 1.0,
+            false_positives_per_s: 0.0,
+            false_positive_lifetime_s: 0.0,
             road_preference: 0.0,
             true_score: [1.0, 1.0],
             false_positive_score: [0.0, 0.0],
+            confident_false_positive_probability: 0.0,
+            confident_false_positive_score: [0.0, 0.0],
             seed: 0,
         }
     }
@@ -110,7 +120,8 @@ struct Ghost {
     b_world: Point3<f64>,
     half_width_m: f64,
     score: f32,
-    frames_left: u32,
+    /// Capture time (s) after which it is gone.
+    until_s: f64,
 }
 
 /// Truth mask + detector error model.
@@ -119,6 +130,8 @@ pub struct OracleSegmenter {
     wobble: NoiseTable,
     missed_last: BTreeMap<u16, bool>,
     ghosts: Vec<Ghost>,
+    /// Capture time of the previous frame (the ghost rate is per second).
+    last_stamp_s: Option<f64>,
 }
 
 impl OracleSegmenter {
@@ -129,6 +142,7 @@ impl OracleSegmenter {
             wobble,
             missed_last: BTreeMap::new(),
             ghosts: Vec::new(),
+            last_stamp_s: None,
         }
     }
 
@@ -140,6 +154,7 @@ impl OracleSegmenter {
     pub fn reset(&mut self) {
         self.missed_last.clear();
         self.ghosts.clear();
+        self.last_stamp_s = None;
     }
 }
 
@@ -222,10 +237,11 @@ impl Segmenter for OracleSegmenter {
                 out.push(inst);
             }
         }
-        // False positives: spawn, render, age.
+        // False positives: age, spawn, render.
+        self.ghosts.retain(|g| g.until_s >= frame.stamp_s);
         self.spawn_ghosts(frame, mask, &mut rng);
         let min_pixels = self.model.min_pixels as usize;
-        for g in &mut self.ghosts {
+        for g in &self.ghosts {
             let pixels = ghost_pixels(g, frame, mask);
             if pixels.len() >= min_pixels {
                 let jitter = rng.random_range(-0.03f32..0.03);
@@ -235,9 +251,7 @@ impl Segmenter for OracleSegmenter {
                     out.push(inst);
                 }
             }
-            g.frames_left = g.frames_left.saturating_sub(1);
         }
-        self.ghosts.retain(|g| g.frames_left > 0);
         Ok(out)
     }
 }
@@ -441,19 +455,27 @@ fn noisy_mask(
 impl OracleSegmenter {
     fn spawn_ghosts(&mut self, frame: &Frame, mask: &[u16], rng: &mut ChaCha8Rng) {
         let m = &self.model;
-        if m.false_positives_per_frame <= 0.0 {
+        // The time this frame stands for: since the previous frame, 1/15 s for the first one,
+        // at most 1 s (a gap in a recording does not rain ghosts).
+        let dt_s = self
+            .last_stamp_s
+            .map_or(1.0 / 15.0, |last| frame.stamp_s - last)
+            .clamp(0.0, 1.0);
+        self.last_stamp_s = Some(frame.stamp_s);
+        let mean = m.false_positives_per_s * dt_s;
+        if mean.is_nan() || mean <= 0.0 {
             return;
         }
         let k = frame.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
         // Poisson draw by inversion (small means).
         let mut count = 0;
-        let mut p = (-m.false_positives_per_frame).exp();
+        let mut p = (-mean).exp();
         let mut cdf = p;
         let r: f64 = rng.random();
         while r > cdf && count < 8 {
             count += 1;
-            p *= m.false_positives_per_frame / f64::from(count);
+            p *= mean / f64::from(count);
             cdf += p;
         }
         for _ in 0..count {
@@ -490,18 +512,21 @@ impl OracleSegmenter {
             let yaw = rng.random_range(0.0..std::f64::consts::TAU);
             let half_len = rng.random_range(0.7..2.0);
             let dir = Vector3::new(yaw.cos(), yaw.sin(), 0.0) * half_len;
-            let mean_life = m.false_positive_lifetime_frames.max(1.0);
-            let life = (-(1.0 - rng.random::<f64>()).ln() * mean_life)
-                .ceil()
-                .clamp(1.0, 10.0 * mean_life);
+            let mean_life_s = m.false_positive_lifetime_s.max(0.0);
+            let life_s =
+                (-(1.0 - rng.random::<f64>()).ln() * mean_life_s).clamp(0.0, 10.0 * mean_life_s);
             let half_width_m = rng.random_range(0.08..0.2);
-            let score = uniform_f32(rng, m.false_positive_score);
+            let score = if rng.random::<f64>() < m.confident_false_positive_probability {
+                uniform_f32(rng, m.confident_false_positive_score)
+            } else {
+                uniform_f32(rng, m.false_positive_score)
+            };
             self.ghosts.push(Ghost {
                 a_world: centre - dir,
                 b_world: centre + dir,
                 half_width_m,
                 score,
-                frames_left: life as u32,
+                until_s: frame.stamp_s + life_s,
             });
         }
     }
@@ -633,7 +658,9 @@ mod tests {
     #[test]
     fn default_model_misses_merges_and_hallucinates() {
         let model = DetectorErrorModel {
-            false_positives_per_frame: 1.0,
+            // One new ghost per frame at 15 Hz, living about 15 frames.
+            false_positives_per_s: 15.0,
+            false_positive_lifetime_s: 1.0,
             merge_probability: 0.3,
             ..DetectorErrorModel::default()
         };
@@ -646,7 +673,7 @@ mod tests {
                 let on_log = inst
                     .pixels
                     .iter()
-                    .filter(|&&p| (100..130).contains(&(p / 320)))
+                    .filter(|&&p| (100..130).contains(&(p / 320)) && (40..280).contains(&(p % 320)))
                     .count();
                 if on_log * 2 > inst.pixels.len() {
                     found += 1;
@@ -666,7 +693,13 @@ mod tests {
         assert!(merged > 5, "merged {merged}");
         assert!(sizes.iter().any(|&s| s != 3600));
         assert!(ghosts > 50, "ghosts {ghosts}");
-        assert!(ghost_scores.iter().all(|&s| s < 0.5));
+        // Most ghosts score low, a few (the confident ones) pass a 0.4 threshold.
+        let confident = ghost_scores.iter().filter(|&&s| s >= 0.4).count();
+        assert!(
+            confident > 0 && confident * 4 < ghosts,
+            "{confident} of {ghosts} ghosts score 0.4 or more"
+        );
+        assert!(ghost_scores.iter().all(|&s| s < 0.65));
         // Deterministic: the same model and frames give the same output.
         let mut a = OracleSegmenter::new(model.clone());
         let mut b = OracleSegmenter::new(model);
