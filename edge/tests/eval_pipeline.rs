@@ -10,7 +10,7 @@ use loggrip_edge::eval::cli::{EvalArgs, evaluate_args};
 use loggrip_edge::eval::pipeline::{EstimateLine, EvalConfig, EvalError, EvalHooks, evaluate};
 use loggrip_edge::eval::{ErrorAccumulator, estimate_error, methods, true_grips};
 use loggrip_edge::frame::{CameraIntrinsics, Frame, Instance, LogTruth, SegmentError, Segmenter};
-use loggrip_edge::grip::synthetic;
+use loggrip_edge::grip::{SelectionConfig, synthetic};
 use loggrip_edge::sim::{FrameSource, SourceError, SourceOptions, open_source};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 
@@ -20,6 +20,7 @@ fn args(source: &str, frames: u64) -> EvalArgs {
         frames: Some(frames),
         method: "all".to_owned(),
         segmenter: "oracle".to_owned(),
+        min_score: 0.0,
         seed: None,
         threads: Some(2),
         json: true,
@@ -285,7 +286,7 @@ fn bad_input_is_counted_never_a_panic() {
         "test",
         &mut source,
         &mut segmenter,
-        vec![methods::build_method("paper").expect("paper")],
+        vec![methods::build_method("paper", SelectionConfig::default()).expect("paper")],
         &EvalConfig::default(),
         &mut hooks,
     )
@@ -335,7 +336,7 @@ fn a_source_without_truth_is_an_error() {
         "DIR",
         &mut NoTruth(source),
         &mut segmenter,
-        vec![methods::build_method("paper").expect("paper")],
+        vec![methods::build_method("paper", SelectionConfig::default()).expect("paper")],
         &EvalConfig::default(),
         &mut hooks,
     )

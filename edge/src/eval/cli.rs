@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::methods::{build_method, build_segmenter, parse_methods};
+use super::methods::{build_method, build_segmenter, parse_methods, selection};
 use super::pipeline::{EvalConfig, EvalHooks, evaluate};
 use super::report::EvalReport;
 use crate::sim::{SourceOptions, open_source};
@@ -38,6 +38,10 @@ pub struct EvalArgs {
     /// an upper bound, not comparable with the paper).
     #[arg(long, default_value = "oracle")]
     pub segmenter: String,
+    /// Lowest detection score a candidate needs to be proposed. The paper's method uses every
+    /// detection (0); `run` proposes from 0.4 up by default (the paper's suggested threshold).
+    #[arg(long, default_value_t = 0.0, value_name = "SCORE")]
+    pub min_score: f32,
     /// Seed of the simulated world and of the detector error model (default: the scenario's
     /// seed for the world, 0 for the detector).
     #[arg(long)]
@@ -73,9 +77,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
 
 /// Everything `eval` does but printing: opens the source, runs the evaluation, returns the report.
 pub fn evaluate_args(args: &EvalArgs) -> anyhow::Result<EvalReport> {
+    let selection = selection(args.min_score)?;
     let methods = parse_methods(&args.method)?
         .into_iter()
-        .map(build_method)
+        .map(|name| build_method(name, selection))
         .collect::<Result<Vec<_>, _>>()?;
     let mut segmenter = build_segmenter(&args.segmenter, args.seed.unwrap_or(0))?;
     let options = SourceOptions {

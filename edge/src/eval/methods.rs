@@ -4,8 +4,8 @@
 
 use super::pipeline::EvalError;
 use crate::frame::Segmenter;
-use crate::grip::GripEstimator;
-use crate::grip::paper::PaperEstimator;
+use crate::grip::paper::{PaperConfig, PaperEstimator};
+use crate::grip::{GripEstimator, SelectionConfig};
 use crate::segment::{DetectorErrorModel, OracleSegmenter};
 
 /// Every grip method, in report order.
@@ -15,14 +15,32 @@ pub const METHODS: &[&str] = &["paper"];
 /// truth mask untouched (an upper bound, not comparable with the paper).
 pub const SEGMENTERS: &[&str] = &["oracle", "perfect"];
 
-/// A fresh estimator for method `name`.
-pub fn build_method(name: &str) -> Result<Box<dyn GripEstimator>, EvalError> {
+/// A fresh estimator for method `name`, proposing by `selection`.
+pub fn build_method(
+    name: &str,
+    selection: SelectionConfig,
+) -> Result<Box<dyn GripEstimator + Send>, EvalError> {
     match name {
-        "paper" => Ok(Box::new(PaperEstimator::default())),
+        "paper" => Ok(Box::new(PaperEstimator::new(PaperConfig {
+            selection,
+            ..PaperConfig::default()
+        }))),
         _ => Err(EvalError::UnknownMethod {
             name: name.to_owned(),
             known: METHODS.join(", "),
         }),
+    }
+}
+
+/// The paper's working range with a score threshold, which must lie in 0..=1.
+pub fn selection(min_score: f32) -> Result<SelectionConfig, EvalError> {
+    if (0.0..=1.0).contains(&min_score) {
+        Ok(SelectionConfig {
+            min_score,
+            ..SelectionConfig::default()
+        })
+    } else {
+        Err(EvalError::BadMinScore { min_score })
     }
 }
 
@@ -54,7 +72,7 @@ pub fn parse_methods(spec: &str) -> Result<Vec<&'static str>, EvalError> {
 }
 
 /// A segmenter by name; `seed` seeds the detector error model.
-pub fn build_segmenter(name: &str, seed: u64) -> Result<Box<dyn Segmenter>, EvalError> {
+pub fn build_segmenter(name: &str, seed: u64) -> Result<Box<dyn Segmenter + Send>, EvalError> {
     let model = match name {
         "oracle" => DetectorErrorModel::default(),
         "perfect" => DetectorErrorModel::perfect(),
@@ -86,9 +104,18 @@ mod tests {
         ));
         assert!(matches!(parse_methods(""), Err(EvalError::NoMethods)));
         for name in METHODS {
-            assert_eq!(build_method(name).expect("builds").name(), *name);
+            assert_eq!(
+                build_method(name, SelectionConfig::default())
+                    .expect("builds")
+                    .name(),
+                *name
+            );
         }
         assert!(build_segmenter("oracle", 1).is_ok());
+        assert!((selection(0.4).expect("0.4").min_score - 0.4).abs() < f32::EPSILON);
+        for bad in [-0.1, 1.5, f32::NAN] {
+            assert!(matches!(selection(bad), Err(EvalError::BadMinScore { .. })));
+        }
         assert!(build_segmenter("onnx", 1).is_err());
     }
 }

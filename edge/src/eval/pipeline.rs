@@ -41,6 +41,8 @@ pub enum EvalError {
     NoMethods,
     #[error("unknown method `{name}`: expected one of {known}, or `all`")]
     UnknownMethod { name: String, known: String },
+    #[error("--min-score {min_score} is outside 0..=1")]
+    BadMinScore { min_score: f32 },
     #[error("unknown segmenter `{name}`: expected one of {known}")]
     UnknownSegmenter { name: String, known: String },
     #[error("the {segmenter} segmenter failed on every frame ({frames}); first error: {first}")]
@@ -116,7 +118,7 @@ pub mod skip {
 }
 
 struct MethodState {
-    estimator: Box<dyn GripEstimator>,
+    estimator: Box<dyn GripEstimator + Send>,
     proposals: ErrorAccumulator,
     candidates: ErrorAccumulator,
     grip_ms: Vec<f64>,
@@ -126,7 +128,7 @@ struct MethodState {
 }
 
 impl MethodState {
-    fn new(estimator: Box<dyn GripEstimator>) -> Self {
+    fn new(estimator: Box<dyn GripEstimator + Send>) -> Self {
         Self {
             estimator,
             proposals: ErrorAccumulator::default(),
@@ -216,7 +218,7 @@ pub fn evaluate(
     source_label: &str,
     source: &mut dyn FrameSource,
     segmenter: &mut dyn Segmenter,
-    methods: Vec<Box<dyn GripEstimator>>,
+    methods: Vec<Box<dyn GripEstimator + Send>>,
     config: &EvalConfig,
     hooks: &mut EvalHooks<'_>,
 ) -> Result<EvalReport, EvalError> {

@@ -60,11 +60,14 @@ pub enum SkipReason {
     DegenerateShape,
     /// Selection: the estimate lies outside the working range.
     OutOfRange,
+    /// Selection: the segmenter's score is below the proposal threshold
+    /// ([`SelectionConfig::min_score`]).
+    LowScore,
 }
 
 impl SkipReason {
     /// Every reason, in declaration order.
-    pub const ALL: [Self; 11] = [
+    pub const ALL: [Self; 12] = [
         Self::BadPose,
         Self::BadDepthImage,
         Self::NoValidDepth,
@@ -76,6 +79,7 @@ impl SkipReason {
         Self::TooFewPoints,
         Self::DegenerateShape,
         Self::OutOfRange,
+        Self::LowScore,
     ];
 
     /// Stable snake-case name for reports.
@@ -92,6 +96,7 @@ impl SkipReason {
             Self::TooFewPoints => "too_few_points",
             Self::DegenerateShape => "degenerate_shape",
             Self::OutOfRange => "out_of_range",
+            Self::LowScore => "low_score",
         }
     }
 
@@ -275,14 +280,19 @@ pub struct SelectionConfig {
     pub min_range_m: f64,
     /// Farthest acceptable grip point (m).
     pub max_range_m: f64,
+    /// Lowest segmenter score a candidate may have to be proposed. The paper uses every
+    /// detection (0.0) and notes that a threshold of 0.4-0.9 would have removed the road
+    /// misdetections behind its worst errors; the edge's `run` uses 0.4 by default.
+    pub min_score: f32,
 }
 
 impl Default for SelectionConfig {
-    /// The paper's loader: 2.7 m to 6.0 m.
+    /// The paper's loader: 2.7 m to 6.0 m, every detection whatever its score.
     fn default() -> Self {
         Self {
             min_range_m: 2.7,
             max_range_m: 6.0,
+            min_score: 0.0,
         }
     }
 }
@@ -295,7 +305,8 @@ impl SelectionConfig {
 
 /// The paper's proposal: the candidate estimate within the working range closest to the camera
 /// (ties: the lower instance index). Counts each candidate out of range as
-/// [`SkipReason::OutOfRange`]. Non-candidates are ignored (their skip, if any, was counted when
+/// [`SkipReason::OutOfRange`], and each in range but scored below
+/// [`SelectionConfig::min_score`] as [`SkipReason::LowScore`]. Non-candidates are ignored (their skip, if any, was counted when
 /// they were estimated).
 pub fn select_proposal(
     estimates: &[GripEstimate],
@@ -309,6 +320,10 @@ pub fn select_proposal(
         }
         if !config.in_range(estimate.range_m) {
             skips.add(SkipReason::OutOfRange);
+            continue;
+        }
+        if estimate.score < config.min_score {
+            skips.add(SkipReason::LowScore);
             continue;
         }
         if best.is_none_or(|(_, range_m)| estimate.range_m < range_m) {
@@ -365,6 +380,30 @@ mod tests {
     }
 
     #[test]
+    fn a_score_threshold_passes_over_low_scored_candidates() {
+        let config = SelectionConfig {
+            min_score: 0.4,
+            ..SelectionConfig::default()
+        };
+        let mut skips = SkipCounts::default();
+        let mut ghost = estimate(0, 3.0, true);
+        ghost.score = 0.39;
+        let mut log = estimate(1, 4.0, true);
+        log.score = 0.4;
+        // The closer, low-scored ghost is counted and passed over; the threshold is inclusive.
+        assert_eq!(
+            select_proposal(&[ghost.clone(), log], &config, &mut skips),
+            Some(1)
+        );
+        assert_eq!(skips.get(SkipReason::LowScore), 1);
+        // The paper's rule (no threshold) proposes the ghost.
+        assert_eq!(
+            select_proposal(&[ghost], &SelectionConfig::default(), &mut skips),
+            Some(0)
+        );
+    }
+
+    #[test]
     fn skip_counts_add_up() {
         let mut a = SkipCounts::default();
         a.add(SkipReason::EmptyMask);
@@ -377,7 +416,7 @@ mod tests {
             a.iter().collect::<Vec<_>>(),
             vec![(SkipReason::BadPose, 1), (SkipReason::EmptyMask, 2)]
         );
-        assert_eq!(SkipReason::ALL.len(), SkipReason::OutOfRange as usize + 1);
+        assert_eq!(SkipReason::ALL.len(), SkipReason::LowScore as usize + 1);
         assert_eq!(SkipReason::TooFewPoints.to_string(), "too_few_points");
     }
 }

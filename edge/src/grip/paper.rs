@@ -388,6 +388,7 @@ mod tests {
             selection: SelectionConfig {
                 min_range_m: 50.0,
                 max_range_m: 60.0,
+                ..SelectionConfig::default()
             },
             ..PaperConfig::default()
         });
