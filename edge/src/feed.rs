@@ -37,6 +37,9 @@ pub enum Feed {
         order: CraneOrder,
         result: GripResult,
     },
+    /// The last log of the source's world was loaded (sent before [`Feed::End`] when
+    /// [`Pacing::until_cleared`] is set).
+    Cleared,
     /// The source has no more frames.
     End,
 }
@@ -50,6 +53,8 @@ pub struct Pacing {
     pub max_frames: Option<u64>,
     /// How long a grip takes, counted in source frames at the source's rate.
     pub grip_duration: Duration,
+    /// End the feed when a grip leaves the source's world without logs (simulator demos).
+    pub until_cleared: bool,
 }
 
 /// The two ends the async side holds.
@@ -126,34 +131,38 @@ fn steer(
     reports
 }
 
-/// Closes the grapple at the approved pose on the source's world.
-fn close_grapple(source: &mut dyn FrameSource, order: &CraneOrder) -> GripResult {
+/// Closes the grapple at the approved pose on the source's world; also returns how many logs
+/// the world has left, when the source knows.
+fn close_grapple(source: &mut dyn FrameSource, order: &CraneOrder) -> (GripResult, Option<usize>) {
     let point = Point3::from(order.grip_surface_world_m);
     let axis = Vector3::from(order.axis_world);
     let Some(target) = GripTarget::from_estimate(point, axis) else {
-        return GripResult::Failed {
+        let result = GripResult::Failed {
             reason: "the approved grip pose is degenerate".into(),
         };
+        return (result, None);
     };
-    match source.execute_grip(&target) {
-        None => GripResult::Failed {
+    let Some(report) = source.execute_grip(&target) else {
+        let result = GripResult::Failed {
             reason: "this source has no crane (a recording)".into(),
-        },
-        Some(report) => match report.outcome {
-            GripOutcome::Gripped { .. } => GripResult::Done { logs_lifted: 1 },
-            GripOutcome::Missed {
-                nearest_log_id,
-                distance_m,
-            } => GripResult::Failed {
-                reason: match nearest_log_id {
-                    Some(id) => format!(
-                        "missed: the nearest log ({id}) is {distance_m:.2} m from the grip point"
-                    ),
-                    None => "missed: no logs left".into(),
-                },
+        };
+        return (result, None);
+    };
+    let result = match report.outcome {
+        GripOutcome::Gripped { .. } => GripResult::Done { logs_lifted: 1 },
+        GripOutcome::Missed {
+            nearest_log_id,
+            distance_m,
+        } => GripResult::Failed {
+            reason: match nearest_log_id {
+                Some(id) => format!(
+                    "missed: the nearest log ({id}) is {distance_m:.2} m from the grip point"
+                ),
+                None => "missed: no logs left".into(),
             },
         },
-    }
+    };
+    (result, Some(report.logs_left))
 }
 
 fn run(
@@ -183,15 +192,22 @@ fn run(
             }
         }
         let mut reports = steer(crane_rx, &mut swing, delivered, grip_frames);
+        let mut cleared = false;
         if let Some(s) = swing.take_if(|s| delivered >= s.done_at_frame) {
-            let result = close_grapple(source, &s.order);
+            let (result, logs_left) = close_grapple(source, &s.order);
+            cleared = logs_left == Some(0);
             reports.push(Feed::GripFinished {
                 order: s.order,
                 result,
             });
         }
+        if cleared && pacing.until_cleared {
+            reports.push(Feed::Cleared);
+            reports.push(Feed::End);
+        }
         for report in reports {
-            if tx.blocking_send(report).is_err() {
+            let end = matches!(report, Feed::End);
+            if tx.blocking_send(report).is_err() || end {
                 return;
             }
         }

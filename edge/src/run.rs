@@ -19,12 +19,11 @@ use loggrip_common::protocol::{MachineId, SiteId, unix_now_ns};
 use crate::control::{
     Authority, AuthorityConfig, CraneDirective, EdgeIdentity, Effects, GripResult,
 };
+use crate::eval::methods;
 use crate::feed::{self, Feed, FeedHandle, Pacing};
 use crate::grip::SkipCounts;
-use crate::grip::paper::{PaperConfig, PaperEstimator};
 use crate::link::EdgeLink;
 use crate::pipeline::{FrameOutput, Pipeline, PipelineConfig, StageTimes};
-use crate::segment::oracle::{DetectorErrorModel, OracleSegmenter};
 use crate::sim::source::{SourceOptions, open_source};
 use crate::standin::StandIn;
 
@@ -37,9 +36,30 @@ pub struct RunArgs {
     #[arg(long, default_value = "sim:sparse", value_name = "SOURCE")]
     pub source: String,
 
-    /// Simulator seed [default: the scenario's].
+    /// Simulator seed [default: the scenario's]; also seeds the oracle's detector error model.
     #[arg(long)]
     pub seed: Option<u64>,
+
+    /// Segmenter: `oracle` (the source's truth masks through the detector error model) or
+    /// `perfect` (truth masks as they are). Needs a source with truth masks (the simulator, or
+    /// a recording with mask.txt).
+    #[arg(long, default_value = "oracle", value_name = "NAME")]
+    pub segmenter: String,
+
+    /// Grip method: `paper` (the published method).
+    #[arg(long, default_value = "paper", value_name = "NAME")]
+    pub method: String,
+
+    /// Lowest detection score a candidate needs to be proposed. 0.4 is the low end of the
+    /// threshold the paper found would have removed its road misdetections; 0 proposes from
+    /// every detection, as the paper's method did.
+    #[arg(long, default_value_t = 0.4, value_name = "SCORE")]
+    pub min_score: f32,
+
+    /// Simulator only: end the run once every log of the scenario has been loaded; exit with an
+    /// error when the frames run out (or Ctrl-C) first.
+    #[arg(long)]
+    pub until_cleared: bool,
 
     /// Site id: the first level of every key (`loggrip/<site>/<machine>/...`).
     #[arg(long, default_value = "dev", env = "LOGGRIP_SITE")]
@@ -181,16 +201,18 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         .with_context(|| format!("opening source {}", args.source))?;
     let rate_hz = args.rate_hz.unwrap_or_else(|| source.frame_rate_hz());
     check_rate(rate_hz)?;
-    let pipeline = Pipeline::new(
-        Box::new(OracleSegmenter::new(DetectorErrorModel::default())),
-        Box::new(PaperEstimator::new(PaperConfig::default())),
-        GripMethod::Paper,
-        PipelineConfig::default(),
-    );
+    let segmenter = methods::build_segmenter(&args.segmenter, args.seed.unwrap_or(0))?;
+    let method = match args.method.as_str() {
+        "paper" => GripMethod::Paper,
+        other => anyhow::bail!("unknown method `{other}`: expected `paper`"),
+    };
+    let estimator = methods::build_method(&args.method, methods::selection(args.min_score)?)?;
+    let pipeline = Pipeline::new(segmenter, estimator, method, PipelineConfig::default());
     let pacing = Pacing {
         rate_hz: Some(rate_hz),
         max_frames: args.frames,
         grip_duration: Duration::from_secs_f64(args.grip_s),
+        until_cleared: args.until_cleared,
     };
     let handle = feed::spawn(source, pipeline, pacing).context("starting the pipeline thread")?;
     Ok((Producer::Pipeline(handle), rate_hz))
@@ -275,6 +297,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut frames_at_last_status: u64 = 0;
     let mut last_status = Instant::now();
     let mut samples = Samples::default();
+    let mut cleared = false;
     let ctrl_c = tokio::signal::ctrl_c();
     tokio::pin!(ctrl_c);
     loop {
@@ -368,6 +391,10 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                         skipped += 1;
                         last_skip = Some(reason);
                     }
+                    Feed::Cleared => {
+                        tracing::info!("every log of the scenario is loaded");
+                        cleared = true;
+                    }
                     Feed::End => break,
                 }
             }
@@ -380,6 +407,9 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))
         .context("closing the zenoh session")?;
+    if args.until_cleared && !cleared {
+        anyhow::bail!("--until-cleared: the run ended with logs still on the ground");
+    }
     Ok(())
 }
 
