@@ -161,12 +161,11 @@ fn help_explains_every_command() {
     }
 }
 
-/// The whole loop on the simulated sparse experiment: the station takes control, switches the
-/// edge to semi-auto, approves proposed candidates, and the edge's crane grips. The paper's
-/// method with all detections (false positives on the ground included) does miss some grips;
-/// this test asserts the loop, not the method's accuracy (that is `loggrip-edge eval`'s job).
+/// The whole sparse experiment, as the demo runs it: the station takes control, switches the
+/// edge to semi-auto and approves every proposal the edge judges graspable; the edge's crane
+/// grips until the scenario's five logs are loaded (`--until-cleared` fails the edge otherwise).
 #[test]
-fn a_station_takes_control_and_the_crane_grips_on_approval() {
+fn a_station_loads_every_log_of_the_sparse_experiment() {
     let port = free_port();
     let mut station = Command::new(bin("loggrip-operator"));
     station.args([
@@ -192,14 +191,13 @@ fn a_station_takes_control_and_the_crane_grips_on_approval() {
         "loop-1",
         "--source",
         "sim:sparse",
-        "--frames",
-        "200",
+        "--until-cleared",
         "--grip-s",
         "1",
         "--connect",
         &endpoint(port),
     ]);
-    let edge_out = Proc::spawn("loggrip-edge run", edge).wait_with_deadline(Duration::from_mins(4));
+    let edge_out = Proc::spawn("loggrip-edge run", edge).wait_with_deadline(Duration::from_mins(8));
     let edge_log = String::from_utf8_lossy(&edge_out.stderr);
     assert!(edge_out.status.success(), "edge failed:\n{edge_log}");
     let out = station.wait_with_deadline(Duration::from_mins(1));
@@ -222,11 +220,21 @@ fn a_station_takes_control_and_the_crane_grips_on_approval() {
     let approvals = summary["approvals_sent"].as_u64().unwrap();
     let grips =
         summary["logs_loaded"].as_u64().unwrap() + summary["grips_failed"].as_u64().unwrap();
-    assert!(
-        approvals >= 1,
-        "no approval in 200 frames: {summary}\n{station_log}"
+    assert_eq!(
+        summary["logs_loaded"], 5,
+        "the station counts five logs loaded: {summary}\n{station_log}"
     );
-    assert!(grips >= 1, "no grip ended: {summary}\n{edge_log}");
+    assert!(
+        edge_log.contains("every log of the scenario is loaded"),
+        "{edge_log}"
+    );
+    assert!(grips >= 5 && approvals >= grips, "{summary}");
+    println!(
+        "sparse, all five logs loaded: {} grips failed, candidate latency median {} ms, p99 {} ms",
+        summary["grips_failed"],
+        summary["candidate_latency_ms"]["median"],
+        summary["candidate_latency_ms"]["p99"]
+    );
     // Every grip started on the edge was approved by the station: never more grips than approvals.
     let started = edge_log.matches("GripStarted").count() as u64;
     assert!(
