@@ -401,6 +401,9 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
     }
     tracing::info!(frames, skipped, bytes_sent = link.bytes_sent, "edge done");
+    // Let the last events leave before the liveliness token goes with the link: subscribers
+    // that stop at "offline" would otherwise miss them.
+    tokio::time::sleep(Duration::from_millis(100)).await;
     drop(link);
     session
         .close()

@@ -78,6 +78,9 @@ pub struct Summary {
     pub samples_refused: u64,
 }
 
+/// How long the station keeps listening after its machine went offline.
+const OFFLINE_GRACE: Duration = Duration::from_millis(500);
+
 /// Median and 99th percentile.
 #[derive(Debug, Default, serde::Serialize)]
 pub struct Latency {
@@ -184,10 +187,14 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
     tokio::pin!(sleep);
     let ctrl_c = tokio::signal::ctrl_c();
     tokio::pin!(ctrl_c);
+    // When the machine goes offline, the station listens a little longer: the edge's last
+    // events may arrive after its liveliness token is gone (they travel on other queues).
+    let mut finish_at: Option<tokio::time::Instant> = None;
     loop {
         tokio::select! {
             _ = &mut ctrl_c => break,
             () = &mut sleep => break,
+            () = async { tokio::time::sleep_until(finish_at.unwrap_or_else(tokio::time::Instant::now)).await }, if finish_at.is_some() => break,
             _ = heartbeat.tick() => {
                 if commander.token(&machine).is_some() {
                     let bytes = commander.heartbeat(&machine, unix_now_ns())?;
@@ -203,9 +210,9 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                 if keys::parse(token.key_expr().as_str()).is_some_and(|(m, _)| m == machine) {
                     if online {
                         seen_online = true;
-                    } else if seen_online && args.duration_s.is_none() {
-                        tracing::info!("the machine went offline: done");
-                        break;
+                    } else if seen_online && args.duration_s.is_none() && finish_at.is_none() {
+                        tracing::info!("the machine went offline: done after {OFFLINE_GRACE:?} for late messages");
+                        finish_at = Some(tokio::time::Instant::now() + OFFLINE_GRACE);
                     }
                 }
             }
