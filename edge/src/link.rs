@@ -21,6 +21,15 @@ pub struct EdgeLink {
     _alive: zenoh::liveliness::LivelinessToken,
     /// Bytes handed to zenoh, for the bandwidth figure in the status.
     pub bytes_sent: u64,
+    /// Messages and bytes per channel (command replies under [`Channel::Command`]).
+    traffic: Vec<(Channel, Traffic)>,
+}
+
+/// Messages and payload bytes handed to zenoh on one channel.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Traffic {
+    pub messages: u64,
+    pub bytes: u64,
 }
 
 impl EdgeLink {
@@ -53,7 +62,25 @@ impl EdgeLink {
             events,
             _alive: alive,
             bytes_sent: 0,
+            traffic: Vec::new(),
         })
+    }
+
+    /// Messages and bytes sent so far, per channel, in the order first used.
+    pub fn traffic(&self) -> &[(Channel, Traffic)] {
+        &self.traffic
+    }
+
+    fn count(&mut self, channel: Channel, bytes: usize) {
+        self.bytes_sent += bytes as u64;
+        let entry = if let Some(i) = self.traffic.iter().position(|(c, _)| *c == channel) {
+            &mut self.traffic[i].1
+        } else {
+            self.traffic.push((channel, Traffic::default()));
+            &mut self.traffic.last_mut().expect("just pushed").1
+        };
+        entry.messages += 1;
+        entry.bytes += bytes as u64;
     }
 
     pub fn keys(&self) -> &MachineKeys {
@@ -66,7 +93,7 @@ impl EdgeLink {
 
     async fn put<M: WireMessage>(&mut self, channel: Channel, body: M) -> anyhow::Result<()> {
         let bytes = self.sender.encode(body, unix_now_ns())?;
-        self.bytes_sent += bytes.len() as u64;
+        self.count(channel, bytes.len());
         let publisher = match channel {
             Channel::Status => &self.status,
             Channel::Detections => &self.detections,
@@ -84,7 +111,7 @@ impl EdgeLink {
     /// Seals a command reply as the next message of this edge (it travels as a query reply).
     pub fn seal_reply(&mut self, reply: CommandReply) -> anyhow::Result<Vec<u8>> {
         let bytes = self.sender.encode(reply, unix_now_ns())?;
-        self.bytes_sent += bytes.len() as u64;
+        self.count(Channel::Command, bytes.len());
         Ok(bytes)
     }
 

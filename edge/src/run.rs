@@ -401,6 +401,15 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
     }
     tracing::info!(frames, skipped, bytes_sent = link.bytes_sent, "edge done");
+    for (channel, t) in link.traffic() {
+        tracing::info!(
+            "sent on {}: {} messages, {} bytes, {:.0} bytes per frame",
+            channel.suffix(),
+            t.messages,
+            t.bytes,
+            t.bytes as f64 / frames.max(1) as f64
+        );
+    }
     // Let the last events leave before the liveliness token goes with the link: subscribers
     // that stop at "offline" would otherwise miss them.
     tokio::time::sleep(Duration::from_millis(100)).await;
