@@ -2,21 +2,17 @@
 //! and hands finished frames to the async side through a bounded tokio channel (back-pressure:
 //! when the network side falls behind, the pipeline waits instead of queueing frames).
 //!
-//! The thread also drives the source's crane hook (the simulator's), because the crane acts on
-//! the world the frames come from. It obeys [`CraneDirective`]s only: a grip takes
-//! [`Pacing::grip_duration`] of frames (the crane swings while the camera keeps looking), a
-//! `Stop` before the end aborts it with the log left where it lies, and only a grip that ran to
-//! its end reaches the world.
+//! The thread also drives the [`Crane`] (the simulator's acts on the world the frames come
+//! from): it hands it the authority's [`CraneDirective`]s as they arrive and polls it once per
+//! frame, and sends its reports on with the frames.
 
 use std::time::{Duration, Instant};
 
 use loggrip_common::protocol::unix_now_ns;
 
-use nalgebra::{Point3, Vector3};
-
 use crate::control::{CraneDirective, CraneOrder, GripResult};
+use crate::crane::{Crane, CraneReport};
 use crate::pipeline::{FrameOutput, Pipeline};
-use crate::sim::crane::{GripOutcome, GripTarget};
 use crate::sim::source::FrameSource;
 
 /// What the pipeline thread sends.
@@ -51,8 +47,6 @@ pub struct Pacing {
     pub rate_hz: Option<f64>,
     /// Stop after this many frames.
     pub max_frames: Option<u64>,
-    /// How long a grip takes, counted in source frames at the source's rate.
-    pub grip_duration: Duration,
     /// End the feed when a grip leaves the source's world without logs (simulator demos).
     pub until_cleared: bool,
 }
@@ -68,112 +62,37 @@ pub struct FeedHandle {
 pub fn spawn(
     mut source: Box<dyn FrameSource>,
     mut pipeline: Pipeline,
+    mut crane: Box<dyn Crane>,
     pacing: Pacing,
 ) -> std::io::Result<FeedHandle> {
     let (tx, rx) = tokio::sync::mpsc::channel::<Feed>(4);
     let (crane_tx, mut crane_rx) = tokio::sync::mpsc::channel::<CraneDirective>(8);
     std::thread::Builder::new()
         .name("loggrip-pipeline".into())
-        .spawn(move || run(source.as_mut(), &mut pipeline, pacing, &tx, &mut crane_rx))?;
+        .spawn(move || {
+            run(
+                source.as_mut(),
+                &mut pipeline,
+                crane.as_mut(),
+                pacing,
+                &tx,
+                &mut crane_rx,
+            );
+        })?;
     Ok(FeedHandle {
         feed: rx,
         crane: crane_tx,
     })
 }
 
-/// A grip in progress: the order and the frame at which it completes.
-struct Swing {
-    order: CraneOrder,
-    done_at_frame: u64,
-}
-
-/// Applies the directives that arrived; returns what to report.
-fn steer(
-    crane_rx: &mut tokio::sync::mpsc::Receiver<CraneDirective>,
-    swing: &mut Option<Swing>,
-    delivered: u64,
-    grip_frames: u64,
-) -> Vec<Feed> {
-    let mut reports = Vec::new();
-    while let Ok(directive) = crane_rx.try_recv() {
-        match directive {
-            CraneDirective::Grip(order) => {
-                if let Some(busy) = swing.as_ref() {
-                    // The authority orders one grip at a time; a second is refused, not queued.
-                    reports.push(Feed::GripFinished {
-                        order,
-                        result: GripResult::Failed {
-                            reason: format!("crane busy with {}", busy.order.candidate),
-                        },
-                    });
-                    continue;
-                }
-                reports.push(Feed::GripStarted {
-                    order: order.clone(),
-                });
-                *swing = Some(Swing {
-                    order,
-                    done_at_frame: delivered + grip_frames,
-                });
-            }
-            CraneDirective::Stop { candidate, reason } => {
-                if let Some(s) = swing.take_if(|s| s.order.candidate == candidate) {
-                    reports.push(Feed::GripFinished {
-                        order: s.order,
-                        result: GripResult::Failed {
-                            reason: format!("stopped: {reason}"),
-                        },
-                    });
-                }
-            }
-        }
-    }
-    reports
-}
-
-/// Closes the grapple at the approved pose on the source's world; also returns how many logs
-/// the world has left, when the source knows.
-fn close_grapple(source: &mut dyn FrameSource, order: &CraneOrder) -> (GripResult, Option<usize>) {
-    let point = Point3::from(order.grip_surface_world_m);
-    let axis = Vector3::from(order.axis_world);
-    let Some(target) = GripTarget::from_estimate(point, axis) else {
-        let result = GripResult::Failed {
-            reason: "the approved grip pose is degenerate".into(),
-        };
-        return (result, None);
-    };
-    let Some(report) = source.execute_grip(&target) else {
-        let result = GripResult::Failed {
-            reason: "this source has no crane (a recording)".into(),
-        };
-        return (result, None);
-    };
-    let result = match report.outcome {
-        GripOutcome::Gripped { .. } => GripResult::Done { logs_lifted: 1 },
-        GripOutcome::Missed {
-            nearest_log_id,
-            distance_m,
-        } => GripResult::Failed {
-            reason: match nearest_log_id {
-                Some(id) => format!(
-                    "missed: the nearest log ({id}) is {distance_m:.2} m from the grip point"
-                ),
-                None => "missed: no logs left".into(),
-            },
-        },
-    };
-    (result, Some(report.logs_left))
-}
-
 fn run(
     source: &mut dyn FrameSource,
     pipeline: &mut Pipeline,
+    crane: &mut dyn Crane,
     pacing: Pacing,
     tx: &tokio::sync::mpsc::Sender<Feed>,
     crane_rx: &mut tokio::sync::mpsc::Receiver<CraneDirective>,
 ) {
-    let grip_frames = (pacing.grip_duration.as_secs_f64() * source.frame_rate_hz()).ceil() as u64;
-    let mut swing: Option<Swing> = None;
     let period = pacing
         .rate_hz
         .filter(|r| r.is_finite() && *r > 0.0)
@@ -191,14 +110,24 @@ fn run(
                 std::thread::sleep(wait);
             }
         }
-        let mut reports = steer(crane_rx, &mut swing, delivered, grip_frames);
+        let mut crane_reports = Vec::new();
+        while let Ok(directive) = crane_rx.try_recv() {
+            crane_reports.extend(crane.obey(directive));
+        }
+        crane_reports.extend(crane.poll(source));
         let mut cleared = false;
-        if let Some(s) = swing.take_if(|s| delivered >= s.done_at_frame) {
-            let (result, logs_left) = close_grapple(source, &s.order);
-            cleared = logs_left == Some(0);
-            reports.push(Feed::GripFinished {
-                order: s.order,
-                result,
+        let mut reports = Vec::new();
+        for report in crane_reports {
+            reports.push(match report {
+                CraneReport::Started { order } => Feed::GripStarted { order },
+                CraneReport::Finished {
+                    order,
+                    result,
+                    logs_left,
+                } => {
+                    cleared |= logs_left == Some(0);
+                    Feed::GripFinished { order, result }
+                }
             });
         }
         if cleared && pacing.until_cleared {

@@ -3,11 +3,13 @@
 //! Stages, each a plain struct or function testable without a network:
 //! sources ([`sim`], [`recording`]) -> segmentation ([`segment`]) -> point cloud ([`cloud`]) ->
 //! tracking ([`track`]) -> grip estimation ([`grip`]). [`frame`] holds the types they share.
+//! Commands go through the [`control`] authority, whose directives drive the [`crane`].
 //! The networked shell around them is thin: [`link`] publishes finished messages over Zenoh,
 //! [`run`] is the main loop.
 
 pub mod cloud;
 pub mod control;
+pub mod crane;
 pub mod eval;
 pub mod feed;
 pub mod frame;

@@ -19,6 +19,7 @@ use loggrip_common::protocol::{MachineId, SiteId, unix_now_ns};
 use crate::control::{
     Authority, AuthorityConfig, CraneDirective, EdgeIdentity, Effects, GripResult,
 };
+use crate::crane::SimCrane;
 use crate::eval::methods;
 use crate::feed::{self, Feed, FeedHandle, Pacing};
 use crate::grip::SkipCounts;
@@ -211,10 +212,12 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
     let pacing = Pacing {
         rate_hz: Some(rate_hz),
         max_frames: args.frames,
-        grip_duration: Duration::from_secs_f64(args.grip_s),
         until_cleared: args.until_cleared,
     };
-    let handle = feed::spawn(source, pipeline, pacing).context("starting the pipeline thread")?;
+    // The grip's duration is in source time: frames at the source's own rate.
+    let crane = SimCrane::new(Duration::from_secs_f64(args.grip_s), source.frame_rate_hz());
+    let handle = feed::spawn(source, pipeline, Box::new(crane), pacing)
+        .context("starting the pipeline thread")?;
     Ok((Producer::Pipeline(handle), rate_hz))
 }
 

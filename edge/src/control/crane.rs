@@ -1,4 +1,5 @@
-//! What the authority tells the crane, and the crane's side of the contract.
+//! What the authority tells the crane and what it hears back; the crane itself is
+//! [`crate::crane::Crane`].
 
 use loggrip_common::protocol::{CandidateId, OperatorId, TrackId};
 
@@ -60,18 +61,6 @@ pub enum CraneDirective {
 pub enum GripResult {
     Done { logs_lifted: u32 },
     Failed { reason: String },
-}
-
-/// A crane the authority's directives drive: the simulator's crane hook, later a real
-/// controller. A crane never moves but on a [`CraneDirective::Grip`]; for an interlock it may
-/// also poll `Authority::motion_permitted`.
-pub trait Crane {
-    /// Performs (or starts) a grip. A synchronous crane (the simulator) returns when it is
-    /// over; an asynchronous one reports through the authority instead.
-    fn execute(&mut self, order: &CraneOrder) -> GripResult;
-
-    /// Stops the grip of `candidate` as soon as possible.
-    fn stop(&mut self, candidate: CandidateId, reason: StopReason);
 }
 
 /// What the crane is doing, as far as the authority knows.

@@ -39,5 +39,5 @@ pub use authority::{
     Authority, CommandResponse, Controller, Effects, GripError, HeartbeatRefused, HeartbeatResponse,
 };
 pub use config::{AuthorityConfig, EdgeIdentity};
-pub use crane::{Crane, CraneDirective, CraneOrder, CraneState, GripResult, StopReason};
+pub use crane::{CraneDirective, CraneOrder, CraneState, GripResult, StopReason};
 pub use replay::REPLAY_WINDOW;

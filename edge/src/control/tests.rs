@@ -19,6 +19,8 @@ use loggrip_common::protocol::{
 };
 
 use super::*;
+use crate::crane::{Crane, CraneReport};
+use crate::sim::source::FrameSource;
 
 pub(super) const EDGE_EPOCH: SessionEpoch = SessionEpoch(0xED6E);
 
@@ -1098,20 +1100,37 @@ fn decoded_entry_point_checks_the_version_too() {
     );
 }
 
-/// A crane stand-in to show how the trait plugs in.
+/// A crane stand-in to show how the trait plugs in: it grips at once.
 struct RecordingCrane {
     orders: Vec<CandidateId>,
     stops: Vec<(CandidateId, StopReason)>,
 }
 
 impl Crane for RecordingCrane {
-    fn execute(&mut self, order: &CraneOrder) -> GripResult {
-        self.orders.push(order.candidate);
-        GripResult::Done { logs_lifted: 1 }
+    fn obey(&mut self, directive: CraneDirective) -> Vec<CraneReport> {
+        match directive {
+            CraneDirective::Grip(order) => {
+                self.orders.push(order.candidate);
+                vec![
+                    CraneReport::Started {
+                        order: order.clone(),
+                    },
+                    CraneReport::Finished {
+                        order,
+                        result: GripResult::Done { logs_lifted: 1 },
+                        logs_left: None,
+                    },
+                ]
+            }
+            CraneDirective::Stop { candidate, reason } => {
+                self.stops.push((candidate, reason));
+                Vec::new()
+            }
+        }
     }
 
-    fn stop(&mut self, candidate: CandidateId, reason: StopReason) {
-        self.stops.push((candidate, reason));
+    fn poll(&mut self, _world: &mut dyn FrameSource) -> Vec<CraneReport> {
+        Vec::new()
     }
 }
 
@@ -1123,16 +1142,18 @@ fn a_synchronous_crane_driven_by_directives() {
         stops: Vec::new(),
     };
     let r = rig.act(&mut anna, approve(1));
-    for d in &r.effects.crane {
-        match d {
-            CraneDirective::Grip(order) => {
-                rig.auth.grip_started(order.candidate, rig.now).unwrap();
-                let result = crane.execute(order);
-                rig.auth
-                    .grip_finished(order.candidate, result, rig.now)
-                    .unwrap();
+    for d in r.effects.crane {
+        for report in crane.obey(d) {
+            match report {
+                CraneReport::Started { order } => {
+                    rig.auth.grip_started(order.candidate, rig.now).unwrap();
+                }
+                CraneReport::Finished { order, result, .. } => {
+                    rig.auth
+                        .grip_finished(order.candidate, result, rig.now)
+                        .unwrap();
+                }
             }
-            CraneDirective::Stop { candidate, reason } => crane.stop(*candidate, *reason),
         }
     }
     assert_eq!(crane.orders, vec![CandidateId(1)]);
