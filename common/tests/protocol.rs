@@ -4,9 +4,9 @@
 // Strategy helpers outside #[test] fns unwrap ids built from regexes that only produce valid ids.
 #![allow(clippy::unwrap_used)]
 use loggrip_common::protocol::edge_to_operator::{
-    DetectedLog, Detections, EdgeEvent, EdgeStatus, GraspClass, GraspConditions, GraspVerdict,
-    GripCandidate, GripCandidates, GripMethod, GripUncertainty, Health, LogSummary, Mode, Stage,
-    StageLatency,
+    CameraFrame, DetectedLog, Detections, EdgeEvent, EdgeStatus, GraspClass, GraspConditions,
+    GraspVerdict, GripCandidate, GripCandidates, GripMethod, GripUncertainty, Health, LogCloud,
+    LogSummary, Mode, Stage, StageLatency, TrackCloud,
 };
 use loggrip_common::protocol::operator_to_edge::{
     Action, Command, CommandReply, ControlToken, OperatingMode, OperatorHeartbeat, Outcome,
@@ -360,6 +360,60 @@ fn event() -> impl Strategy<Value = EdgeEvent> {
     ]
 }
 
+fn camera_frame() -> impl Strategy<Value = CameraFrame> {
+    (
+        any::<u64>(),
+        any::<i64>(),
+        (1u32..4000, 1u32..4000, 1u32..2000, 1u32..2000),
+        prop::collection::vec(any::<u8>(), 0..512),
+    )
+        .prop_map(|(frame_id, capture_time_ns, (sw, sh, w, h), middle)| {
+            let mut jpeg = vec![0xFF, 0xD8];
+            jpeg.extend(middle);
+            jpeg.extend([0xFF, 0xD9]);
+            CameraFrame {
+                frame_id,
+                capture_time_ns,
+                source_width: sw,
+                source_height: sh,
+                width: w,
+                height: h,
+                jpeg,
+            }
+        })
+}
+
+fn log_cloud() -> impl Strategy<Value = LogCloud> {
+    (
+        any::<u64>(),
+        any::<i64>(),
+        point(),
+        0.001f32..0.5,
+        prop::collection::vec(
+            (
+                any::<u64>(),
+                prop::collection::vec(any::<[i16; 3]>(), 0..64),
+            ),
+            0..6,
+        ),
+    )
+        .prop_map(
+            |(frame_id, capture_time_ns, origin_world_m, step_m, logs)| LogCloud {
+                frame_id,
+                capture_time_ns,
+                origin_world_m,
+                step_m,
+                logs: logs
+                    .into_iter()
+                    .map(|(t, points)| TrackCloud {
+                        track_id: TrackId(t),
+                        points,
+                    })
+                    .collect(),
+            },
+        )
+}
+
 fn token() -> impl Strategy<Value = ControlToken> {
     (any::<u64>(), any::<u64>()).prop_map(|(e, nonce)| ControlToken {
         edge_epoch: SessionEpoch(e),
@@ -477,6 +531,12 @@ proptest! {
     fn replies_round_trip(s in sender(), body in reply()) { round_trip(s, body)?; }
 
     #[test]
+    fn camera_frames_round_trip(s in sender(), body in camera_frame()) { round_trip(s, body)?; }
+
+    #[test]
+    fn log_clouds_round_trip(s in sender(), body in log_cloud()) { round_trip(s, body)?; }
+
+    #[test]
     fn heartbeats_round_trip(s in sender(), operator in operator(), control_token in prop::option::of(token())) {
         round_trip(s, OperatorHeartbeat { operator, control_token })?;
     }
@@ -491,6 +551,8 @@ proptest! {
         let _ = protocol::decode::<Command>(&bytes);
         let _ = protocol::decode::<CommandReply>(&bytes);
         let _ = protocol::decode::<OperatorHeartbeat>(&bytes);
+        let _ = protocol::decode::<CameraFrame>(&bytes);
+        let _ = protocol::decode::<LogCloud>(&bytes);
     }
 
     /// Flipping bytes of a valid message gives the message back or an error, never a panic.
@@ -647,6 +709,28 @@ fn invalid_content_names_the_field() {
     let err =
         protocol::decode::<GripCandidates>(&sender.encode(bad_proposal, 0).unwrap()).unwrap_err();
     assert!(err.to_string().contains("proposed"), "{err}");
+
+    let not_a_jpeg = CameraFrame {
+        frame_id: 1,
+        capture_time_ns: 0,
+        source_width: W,
+        source_height: H,
+        width: 64,
+        height: 36,
+        jpeg: b"PNG or anything".to_vec(),
+    };
+    let err = protocol::decode::<CameraFrame>(&sender.encode(not_a_jpeg, 0).unwrap()).unwrap_err();
+    assert!(err.to_string().contains("jpeg"), "{err}");
+
+    let zero_step = LogCloud {
+        frame_id: 1,
+        capture_time_ns: 0,
+        origin_world_m: [0.0; 3],
+        step_m: 0.0,
+        logs: vec![],
+    };
+    let err = protocol::decode::<LogCloud>(&sender.encode(zero_step, 0).unwrap()).unwrap_err();
+    assert!(err.to_string().contains("step_m"), "{err}");
 }
 
 #[test]

@@ -6,7 +6,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use loggrip_common::protocol::edge_to_operator::{
-    Detections, EdgeEvent, EdgeStatus, GripCandidates,
+    CameraFrame, Detections, EdgeEvent, EdgeStatus, GripCandidates, LogCloud,
 };
 use loggrip_common::protocol::operator_to_edge::{Command, CommandReply, OperatorHeartbeat};
 use loggrip_common::protocol::{WireMessage, decode, encode};
@@ -30,4 +30,6 @@ fuzz_target!(|data: &[u8]| {
     check::<Command>(data);
     check::<CommandReply>(data);
     check::<OperatorHeartbeat>(data);
+    check::<CameraFrame>(data);
+    check::<LogCloud>(data);
 });

@@ -97,6 +97,55 @@ pub struct DetectedLog {
     pub summary: Option<LogSummary>,
 }
 
+/// A downsampled camera frame for viewing (its own key, a few per second). The mask overlay is
+/// drawn from the masks in [`Detections`] of the same `frame_id`, scaled from the source image
+/// size to the JPEG's; nothing is baked into the picture.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraFrame {
+    pub frame_id: u64,
+    pub capture_time_ns: i64,
+    /// Size of the camera image the detections refer to (pixels).
+    pub source_width: u32,
+    pub source_height: u32,
+    /// Size of the JPEG (pixels).
+    pub width: u32,
+    pub height: u32,
+    /// Baseline JPEG, RGB (postcard stores bytes as they are, after a length).
+    pub jpeg: Vec<u8>,
+}
+
+/// The points of the logs seen in one frame, quantized and downsampled for viewing.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LogCloud {
+    pub frame_id: u64,
+    pub capture_time_ns: i64,
+    /// World position the quantized points are relative to (m).
+    pub origin_world_m: [f64; 3],
+    /// Size of one quantization step (m): a point is `origin + step * q`.
+    pub step_m: f32,
+    pub logs: Vec<TrackCloud>,
+}
+
+/// One log's points in a [`LogCloud`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrackCloud {
+    pub track_id: TrackId,
+    /// Quantized world positions (x, y, z steps from the origin).
+    pub points: Vec<[i16; 3]>,
+}
+
+impl LogCloud {
+    /// The world position of a quantized point (m).
+    pub fn point_world_m(&self, q: [i16; 3]) -> [f64; 3] {
+        let step = f64::from(self.step_m);
+        [
+            self.origin_world_m[0] + step * f64::from(q[0]),
+            self.origin_world_m[1] + step * f64::from(q[1]),
+            self.origin_world_m[2] + step * f64::from(q[2]),
+        ]
+    }
+}
+
 /// Every log the edge segmented in one frame.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Detections {

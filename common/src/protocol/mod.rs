@@ -40,8 +40,8 @@ pub use types::{
 /// The protocol version this build speaks.
 pub const PROTOCOL_VERSION: u16 = 1;
 
-/// Largest payload [`decode`] accepts (bytes). Camera frames travel as separate JPEG payloads;
-/// the largest protocol message (detections of a dense pile) is a few tens of kB.
+/// Largest payload [`decode`] accepts (bytes). The largest messages are camera frames (a
+/// downsampled JPEG, tens of kB) and detections of a dense pile (a few tens of kB).
 pub const MAX_MESSAGE_BYTES: usize = 4 * 1024 * 1024;
 
 /// Which message an envelope carries. The discriminant is the second field on the wire.
@@ -55,10 +55,12 @@ pub enum MessageKind {
     Command = 5,
     CommandReply = 6,
     OperatorHeartbeat = 7,
+    CameraFrame = 8,
+    LogCloud = 9,
 }
 
 impl MessageKind {
-    pub const ALL: [Self; 7] = [
+    pub const ALL: [Self; 9] = [
         Self::EdgeStatus,
         Self::Detections,
         Self::GripCandidates,
@@ -66,6 +68,8 @@ impl MessageKind {
         Self::Command,
         Self::CommandReply,
         Self::OperatorHeartbeat,
+        Self::CameraFrame,
+        Self::LogCloud,
     ];
 
     /// The kind whose wire byte is `byte`.

@@ -1,7 +1,8 @@
 //! Content checks run by [`super::decode`] after a payload parsed: what serde alone cannot say.
 
 use super::edge_to_operator::{
-    DetectedLog, Detections, EdgeEvent, EdgeStatus, GripCandidate, GripCandidates,
+    CameraFrame, DetectedLog, Detections, EdgeEvent, EdgeStatus, GripCandidate, GripCandidates,
+    LogCloud,
 };
 use super::operator_to_edge::{Command, CommandReply, OperatorHeartbeat, Outcome, RejectReason};
 use super::{Header, Invalid, MessageKind, WireMessage};
@@ -12,6 +13,8 @@ pub const MAX_IMAGE_SIDE_PX: u32 = 8192;
 pub const MAX_TEXT_LEN: usize = 1024;
 /// Most logs in one frame, candidates in one message, issues in one status.
 pub const MAX_ITEMS: usize = 1024;
+/// Most points of one log in a [`LogCloud`].
+pub const MAX_POINTS_PER_LOG: usize = 8192;
 
 pub(super) fn header(h: &Header) -> Result<(), Invalid> {
     h.site
@@ -123,6 +126,62 @@ fn detected_log(i: usize, log: &DetectedLog, width: u32, height: u32) -> Result<
         finite32(&at("summary.extent_m"), &s.extent_m)?;
     }
     Ok(())
+}
+
+fn image_side(field: &str, side: u32) -> Result<(), Invalid> {
+    if side == 0 || side > MAX_IMAGE_SIDE_PX {
+        return Err(Invalid::new(
+            field,
+            format!("{side} px is outside 1..={MAX_IMAGE_SIDE_PX}"),
+        ));
+    }
+    Ok(())
+}
+
+impl WireMessage for CameraFrame {
+    const KIND: MessageKind = MessageKind::CameraFrame;
+
+    fn validate(&self) -> Result<(), Invalid> {
+        image_side("source_width", self.source_width)?;
+        image_side("source_height", self.source_height)?;
+        image_side("width", self.width)?;
+        image_side("height", self.height)?;
+        // A JPEG starts with SOI (FF D8) and ends with EOI (FF D9); the rest is the viewer's.
+        if !(self.jpeg.len() >= 4
+            && self.jpeg.starts_with(&[0xFF, 0xD8])
+            && self.jpeg.ends_with(&[0xFF, 0xD9]))
+        {
+            return Err(Invalid::new("jpeg", "not a JPEG (no start or end marker)"));
+        }
+        Ok(())
+    }
+}
+
+impl WireMessage for LogCloud {
+    const KIND: MessageKind = MessageKind::LogCloud;
+
+    fn validate(&self) -> Result<(), Invalid> {
+        finite("origin_world_m", &self.origin_world_m)?;
+        if !(self.step_m.is_finite() && self.step_m > 0.0 && self.step_m <= 1.0) {
+            return Err(Invalid::new(
+                "step_m",
+                format!("{} m is outside (0, 1]", self.step_m),
+            ));
+        }
+        count("logs", self.logs.len())?;
+        for (i, log) in self.logs.iter().enumerate() {
+            if log.points.len() > MAX_POINTS_PER_LOG {
+                return Err(Invalid::new(
+                    format!("logs[{i}].points"),
+                    format!(
+                        "{} points, the limit is {MAX_POINTS_PER_LOG}",
+                        log.points.len()
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 impl WireMessage for Detections {
