@@ -357,6 +357,13 @@ fn event() -> impl Strategy<Value = EdgeEvent> {
         (mode(), mode(), prop::option::of(operator()))
             .prop_map(|(from, to, by)| EdgeEvent::ModeChanged { from, to, by }),
         prop::option::of(operator()).prop_map(|holder| EdgeEvent::ControlChanged { holder }),
+        (operator(), text(), mode()).prop_map(|(operator, command, mode)| {
+            EdgeEvent::CommandAccepted {
+                operator,
+                command,
+                mode,
+            }
+        }),
     ]
 }
 

@@ -253,4 +253,13 @@ pub enum EdgeEvent {
     ControlChanged {
         holder: Option<OperatorId>,
     },
+    /// A command the edge accepted (every operator's, so that each view and recording shows
+    /// who did what). Published before the events of its effects.
+    CommandAccepted {
+        operator: OperatorId,
+        /// The command's name and argument as people read it (`Approve C12`, `Hold`, ...).
+        command: String,
+        /// The mode after it.
+        mode: Mode,
+    },
 }

@@ -303,6 +303,12 @@ impl WireMessage for EdgeEvent {
                 text("command", command)?;
                 reason("reason", r)
             }
+            Self::CommandAccepted {
+                operator, command, ..
+            } => {
+                op("operator", operator)?;
+                text("command", command)
+            }
             Self::ModeChanged { by: Some(by), .. } => op("by", by),
             Self::ControlChanged { holder: Some(h) } => op("holder", h),
             Self::GripDone { .. }

@@ -419,18 +419,38 @@ impl Authority {
             // Fail-safe: an EStop stops even when it arrives late or under a reused sequence
             // number (it cannot be recorded; only an identical retry is answered from the
             // cache).
+            let first = effects.events.len();
             self.estop(&cmd.operator, effects);
+            effects.events.insert(
+                first,
+                EdgeEvent::CommandAccepted {
+                    operator: cmd.operator.clone(),
+                    command: describe(&cmd.action),
+                    mode: self.mode,
+                },
+            );
             return reply(Outcome::Accepted {
                 mode: self.mode,
                 control_token: None,
             });
         }
+        let first = effects.events.len();
         let verdict = self.execute(cmd, header.epoch, now, effects);
         let answer = match verdict {
-            Ok(control_token) => reply(Outcome::Accepted {
-                mode: self.mode,
-                control_token,
-            }),
+            Ok(control_token) => {
+                effects.events.insert(
+                    first,
+                    EdgeEvent::CommandAccepted {
+                        operator: cmd.operator.clone(),
+                        command: describe(&cmd.action),
+                        mode: self.mode,
+                    },
+                );
+                reply(Outcome::Accepted {
+                    mode: self.mode,
+                    control_token,
+                })
+            }
             Err(reason) => reject(reason, effects),
         };
         let pinned = self.controller.as_ref().map(Controller::session);
@@ -783,4 +803,15 @@ fn truncate(s: &str, max: usize) -> String {
         end -= 1;
     }
     s[..end].to_string()
+}
+
+/// A command as people read it in an event: its name and argument.
+fn describe(action: &Action) -> String {
+    match action {
+        Action::SetMode { mode } => format!("SetMode {mode:?}"),
+        Action::Approve { candidate, .. } => format!("Approve {candidate}"),
+        Action::Select { track } => format!("Select {track}"),
+        Action::Reject { candidate } => format!("Reject {candidate}"),
+        other => other.name().to_owned(),
+    }
 }

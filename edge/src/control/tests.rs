@@ -258,9 +258,16 @@ fn control_is_granted_once_bound_to_the_edge_epoch() {
     assert_eq!(token.edge_epoch, EDGE_EPOCH);
     assert_eq!(
         r.effects.events,
-        vec![EdgeEvent::ControlChanged {
-            holder: Some(anna.id.clone())
-        }]
+        vec![
+            EdgeEvent::CommandAccepted {
+                operator: anna.id.clone(),
+                command: "RequestControl".into(),
+                mode: Mode::Manual,
+            },
+            EdgeEvent::ControlChanged {
+                holder: Some(anna.id.clone())
+            }
+        ]
     );
     assert_eq!(
         r.reply,
@@ -364,11 +371,18 @@ fn approve_in_semiauto_orders_exactly_that_grip() {
     assert_eq!(order.approved_by, anna.id);
     assert_eq!(
         r.effects.events,
-        vec![EdgeEvent::GripStarted {
-            candidate: CandidateId(1),
-            track_ids: vec![TrackId(1)],
-            by: anna.id.clone(),
-        }]
+        vec![
+            EdgeEvent::CommandAccepted {
+                operator: anna.id.clone(),
+                command: "Approve C1".into(),
+                mode: Mode::SemiAuto,
+            },
+            EdgeEvent::GripStarted {
+                candidate: CandidateId(1),
+                track_ids: vec![TrackId(1)],
+                by: anna.id.clone(),
+            }
+        ]
     );
     assert_eq!(
         rig.auth.crane_state(),
