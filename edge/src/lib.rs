@@ -22,6 +22,7 @@ pub mod segment;
 pub mod sim;
 pub mod standin;
 pub mod track;
+pub mod view;
 
 /// Logs to stderr; `RUST_LOG` overrides the default `info` (zenoh's own chatter at `warn`).
 pub fn init_logging() {

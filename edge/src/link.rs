@@ -4,7 +4,7 @@
 
 use anyhow::Context as _;
 use loggrip_common::protocol::edge_to_operator::{
-    Detections, EdgeEvent, EdgeStatus, GripCandidates,
+    CameraFrame, Detections, EdgeEvent, EdgeStatus, GripCandidates, LogCloud,
 };
 use loggrip_common::protocol::keys::{Channel, MachineKeys};
 use loggrip_common::protocol::operator_to_edge::CommandReply;
@@ -18,6 +18,8 @@ pub struct EdgeLink {
     detections: zenoh::pubsub::Publisher<'static>,
     candidates: zenoh::pubsub::Publisher<'static>,
     events: zenoh::pubsub::Publisher<'static>,
+    camera: zenoh::pubsub::Publisher<'static>,
+    cloud: zenoh::pubsub::Publisher<'static>,
     _alive: zenoh::liveliness::LivelinessToken,
     /// Bytes handed to zenoh, for the bandwidth figure in the status.
     pub bytes_sent: u64,
@@ -46,6 +48,8 @@ impl EdgeLink {
         let detections = publisher(Channel::Detections).await?;
         let candidates = publisher(Channel::Candidates).await?;
         let events = publisher(Channel::Events).await?;
+        let camera = publisher(Channel::CameraJpeg).await?;
+        let cloud = publisher(Channel::Cloud).await?;
         let alive_key = keys.key(Channel::Alive);
         let alive = session
             .liveliness()
@@ -60,6 +64,8 @@ impl EdgeLink {
             detections,
             candidates,
             events,
+            camera,
+            cloud,
             _alive: alive,
             bytes_sent: 0,
             traffic: Vec::new(),
@@ -99,6 +105,8 @@ impl EdgeLink {
             Channel::Detections => &self.detections,
             Channel::Candidates => &self.candidates,
             Channel::Events => &self.events,
+            Channel::CameraJpeg => &self.camera,
+            Channel::Cloud => &self.cloud,
             other => anyhow::bail!("the edge does not publish envelopes on {other:?}"),
         };
         publisher
@@ -129,5 +137,13 @@ impl EdgeLink {
 
     pub async fn event(&mut self, e: EdgeEvent) -> anyhow::Result<()> {
         self.put(Channel::Events, e).await
+    }
+
+    pub async fn camera(&mut self, c: CameraFrame) -> anyhow::Result<()> {
+        self.put(Channel::CameraJpeg, c).await
+    }
+
+    pub async fn cloud(&mut self, c: LogCloud) -> anyhow::Result<()> {
+        self.put(Channel::Cloud, c).await
     }
 }

@@ -16,6 +16,7 @@ use nalgebra::Vector3;
 use crate::frame::{Frame, Instance, SegmentError, Segmenter};
 use crate::grip::{GripEstimate, GripEstimator, SkipCounts, estimate_frame};
 use crate::track::{SortTracker, TrackFrame, TrackerConfig};
+use crate::view::{ViewProducts, Views};
 
 /// Time spent in each stage of one frame (ms).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -34,6 +35,10 @@ pub struct FrameOutput {
     pub proposal: Option<GripEstimate>,
     pub times: StageTimes,
     pub skips: SkipCounts,
+    /// The camera frame and point cloud for viewers, when due ([`Pipeline::with_views`]).
+    pub views: ViewProducts,
+    /// Why the view products of this frame are missing, if they failed.
+    pub view_error: Option<String>,
 }
 
 /// Pipeline settings.
@@ -63,6 +68,7 @@ pub struct Pipeline {
     method: GripMethod,
     config: PipelineConfig,
     last_candidate: u64,
+    views: Option<Views>,
 }
 
 impl Pipeline {
@@ -79,7 +85,15 @@ impl Pipeline {
             method,
             config,
             last_candidate: 0,
+            views: None,
         }
+    }
+
+    /// Also builds the view products (camera JPEG, log point cloud) at their rates.
+    #[must_use]
+    pub fn with_views(mut self, views: Views) -> Self {
+        self.views = Some(views);
+        self
     }
 
     /// Runs one frame; `capture_time_ns` is stamped on both messages.
@@ -101,6 +115,13 @@ impl Pipeline {
         );
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| b.duration_since(a).as_secs_f64() * 1e3;
+        let (views, view_error) = match self.views.as_mut() {
+            None => (ViewProducts::default(), None),
+            Some(v) => match v.frame(frame, capture_time_ns, &instances, &tracks) {
+                Ok(products) => (products, None),
+                Err(e) => (ViewProducts::default(), Some(e.to_string())),
+            },
+        };
 
         let detections = detections(
             frame,
@@ -151,6 +172,8 @@ impl Pipeline {
                 grip_ms: ms(t2, t3),
             },
             skips: grips.skips,
+            views,
+            view_error,
         })
     }
 }

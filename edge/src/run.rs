@@ -27,6 +27,7 @@ use crate::link::EdgeLink;
 use crate::pipeline::{FrameOutput, Pipeline, PipelineConfig, StageTimes};
 use crate::sim::source::{SourceOptions, open_source};
 use crate::standin::StandIn;
+use crate::view::{ViewConfig, ViewProducts, Views};
 
 /// Arguments of `loggrip-edge run`.
 #[derive(Debug, clap::Args)]
@@ -56,6 +57,18 @@ pub struct RunArgs {
     /// every detection, as the paper's method did.
     #[arg(long, default_value_t = 0.4, value_name = "SCORE")]
     pub min_score: f32,
+
+    /// Camera frames (downsampled JPEG) per second for viewers, on `camera/jpeg`; 0 = none.
+    #[arg(long, default_value_t = 2.0, value_name = "HZ")]
+    pub camera_hz: f64,
+
+    /// Width of those JPEGs (pixels; the height keeps the aspect ratio).
+    #[arg(long, default_value_t = 640, value_name = "PX")]
+    pub camera_width: u32,
+
+    /// Log point clouds per second for viewers, on `cloud`; 0 = none.
+    #[arg(long, default_value_t = 2.0, value_name = "HZ")]
+    pub cloud_hz: f64,
 
     /// Simulator only: end the run once every log of the scenario has been loaded; exit with an
     /// error when the frames run out (or Ctrl-C) first.
@@ -149,6 +162,8 @@ impl Producer {
                     proposal: None,
                     times: StageTimes::default(),
                     skips: SkipCounts::default(),
+                    views: ViewProducts::default(),
+                    view_error: None,
                 })))
             }
             Self::Pipeline(handle) => handle.feed.recv().await,
@@ -208,7 +223,25 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         other => anyhow::bail!("unknown method `{other}`: expected `paper`"),
     };
     let estimator = methods::build_method(&args.method, methods::selection(args.min_score)?)?;
-    let pipeline = Pipeline::new(segmenter, estimator, method, PipelineConfig::default());
+    for (flag, hz) in [
+        ("--camera-hz", args.camera_hz),
+        ("--cloud-hz", args.cloud_hz),
+    ] {
+        if !(hz.is_finite() && (0.0..=30.0).contains(&hz)) {
+            anyhow::bail!("{flag} {hz} is outside 0..=30");
+        }
+    }
+    if !(16..=4096).contains(&args.camera_width) {
+        anyhow::bail!("--camera-width {} is outside 16..=4096", args.camera_width);
+    }
+    let views = Views::new(ViewConfig {
+        camera_hz: args.camera_hz,
+        camera_width_px: args.camera_width,
+        cloud_hz: args.cloud_hz,
+        ..ViewConfig::default()
+    });
+    let pipeline =
+        Pipeline::new(segmenter, estimator, method, PipelineConfig::default()).with_views(views);
     let pacing = Pacing {
         rate_hz: Some(rate_hz),
         max_frames: args.frames,
@@ -373,6 +406,15 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                         let effects = authority.update_candidates(&out.candidates, now);
                         link.detections(out.detections).await?;
                         link.candidates(out.candidates).await?;
+                        if let Some(camera) = out.views.camera {
+                            link.camera(camera).await?;
+                        }
+                        if let Some(cloud) = out.views.cloud {
+                            link.cloud(cloud).await?;
+                        }
+                        if let Some(e) = out.view_error {
+                            tracing::warn!("view products: {e}");
+                        }
                         samples.publish.push(t0.elapsed().as_secs_f32() * 1e3);
                         frames += 1;
                         carry_out(&mut link, &mut producer, effects).await?;

@@ -36,6 +36,7 @@ pub use types::{
     BoxPx, CandidateId, IdError, MAX_ID_LEN, MachineId, OperatorId, Pose, SessionEpoch, SiteId,
     TrackId,
 };
+pub use validate::{MAX_IMAGE_SIDE_PX, MAX_ITEMS, MAX_POINTS_PER_LOG, MAX_TEXT_LEN};
 
 /// The protocol version this build speaks.
 pub const PROTOCOL_VERSION: u16 = 1;
