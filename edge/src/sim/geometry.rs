@@ -154,6 +154,31 @@ impl TruncatedCone {
         best
     }
 
+    /// The ray test prepared for rays from `origin`: the terms that depend only on the origin
+    /// are computed once (per frame), see [`ConeFan::row`].
+    pub fn fan(&self, origin: &Point3<f64>) -> ConeFan {
+        let k = self.slope();
+        let wo = origin - self.a;
+        let ho = wo.dot(&self.axis);
+        let ro = self.radius_a_m + k * ho;
+        let ww = wo.dot(&wo);
+        let l = self.length_m;
+        ConeFan {
+            wo,
+            axis: self.axis,
+            k,
+            ho,
+            ro,
+            qc: ww - ho * ho - ro * ro,
+            length_m: l,
+            caps: self.caps,
+            radius_a_m: self.radius_a_m,
+            radius_b_m: self.radius_b_m,
+            cap_a: ww,
+            cap_b: ww - 2.0 * l * ho + l * l,
+        }
+    }
+
     /// Outward unit normal of `surface` at point `p` (assumed on it).
     pub fn normal_at(&self, p: &Point3<f64>, surface: ConeSurface) -> Vector3<f64> {
         match surface {
@@ -183,6 +208,111 @@ impl TruncatedCone {
             *c = self.a + self.axis * h + self.across1 * s1 + self.across2 * s2;
         }
         out
+    }
+}
+
+/// [`TruncatedCone::intersect`] prepared for one ray origin (see [`TruncatedCone::fan`]).
+#[derive(Clone, Copy, Debug)]
+pub struct ConeFan {
+    wo: Vector3<f64>,
+    axis: Vector3<f64>,
+    k: f64,
+    ho: f64,
+    ro: f64,
+    qc: f64,
+    length_m: f64,
+    caps: bool,
+    radius_a_m: f64,
+    radius_b_m: f64,
+    /// `|wo - axis * h|^2` at the two caps (`h` = 0 and `length_m`).
+    cap_a: f64,
+    cap_b: f64,
+}
+
+impl ConeFan {
+    /// The test for the row of rays `d0 + du * u` (an image row: `u` is the column).
+    #[inline]
+    pub fn row(&self, d0: &Vector3<f64>, du: &Vector3<f64>) -> ConeRow {
+        ConeRow {
+            hd0: d0.dot(&self.axis),
+            hdu: du.dot(&self.axis),
+            wd0: self.wo.dot(d0),
+            wdu: self.wo.dot(du),
+            dd0: d0.dot(d0),
+            dd1: 2.0 * d0.dot(du),
+            dd2: du.dot(du),
+            fan: *self,
+        }
+    }
+}
+
+/// [`TruncatedCone::intersect`] for the rays of one image row: every dot product is a
+/// polynomial in the column, so a pixel costs a few multiply-adds, a square root and a
+/// division.
+#[derive(Clone, Copy, Debug)]
+pub struct ConeRow {
+    hd0: f64,
+    hdu: f64,
+    wd0: f64,
+    wdu: f64,
+    dd0: f64,
+    dd1: f64,
+    dd2: f64,
+    fan: ConeFan,
+}
+
+impl ConeRow {
+    /// Nearest intersection of the ray of column `u` with `t` in `(t_min, t_max)`.
+    #[inline]
+    pub fn intersect(&self, u: f64, t_min: f64, t_max: f64) -> Option<(f64, ConeSurface)> {
+        let f = &self.fan;
+        let hd = self.hd0 + self.hdu * u;
+        let wd = self.wd0 + self.wdu * u;
+        let dd = self.dd0 + (self.dd1 + self.dd2 * u) * u;
+        let kd = f.k * hd;
+        let qa = dd - hd * hd - kd * kd;
+        let qb = 2.0 * (wd - f.ho * hd - f.ro * kd);
+        let qc = f.qc;
+        let mut best: Option<(f64, ConeSurface)> = None;
+        let mut t_best = t_max;
+        if qa.abs() > 1e-12 {
+            let disc = qb * qb - 4.0 * qa * qc;
+            if disc >= 0.0 {
+                let sq = disc.sqrt();
+                let q = -0.5 * (qb + qb.signum() * sq);
+                let (mut t0, mut t1) = (q / qa, if q == 0.0 { q / qa } else { qc / q });
+                if t0 > t1 {
+                    std::mem::swap(&mut t0, &mut t1);
+                }
+                for t in [t0, t1] {
+                    if t > t_min && t < t_best {
+                        let h = f.ho + t * hd;
+                        if (0.0..=f.length_m).contains(&h) && f.ro + kd * t >= 0.0 {
+                            t_best = t;
+                            best = Some((t, ConeSurface::Side));
+                            break;
+                        }
+                    }
+                }
+            }
+        }
+        if f.caps && hd.abs() > 1e-12 {
+            for (h_cap, r_cap, c, surface) in [
+                (0.0, f.radius_a_m, f.cap_a, ConeSurface::CapA),
+                (f.length_m, f.radius_b_m, f.cap_b, ConeSurface::CapB),
+            ] {
+                let t = (h_cap - f.ho) / hd;
+                if t > t_min && t < t_best {
+                    // |wo + d t - axis h_cap|^2
+                    let q2 = c + 2.0 * t * (wd - h_cap * hd) + t * t * dd;
+                    if q2 <= r_cap * r_cap {
+                        t_best = t;
+                        best = Some((t, surface));
+                    }
+                }
+            }
+        }
+        best
     }
 }
 
@@ -345,6 +475,54 @@ mod tests {
             )
             .unwrap();
         assert!((t - 0.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn row_test_matches_the_plain_test() {
+        let cones = [
+            cylinder(),
+            TruncatedCone::new(
+                Point3::new(1.0, 2.0, 0.2),
+                Point3::new(-2.0, 5.0, 0.4),
+                0.1,
+                0.3,
+                true,
+            )
+            .unwrap(),
+            TruncatedCone::new(
+                Point3::new(0.5, 4.0, 3.0),
+                Point3::new(0.5, 4.0, 9.0),
+                1.5,
+                0.0,
+                false,
+            )
+            .unwrap(),
+        ];
+        let origin = Point3::new(0.3, -3.0, 1.8);
+        let du = Vector3::new(0.002, 0.0001, -0.0003);
+        let mut hits = 0;
+        for cone in &cones {
+            let fan = cone.fan(&origin);
+            for row in 0..40 {
+                let d0 = Vector3::new(-1.2, 1.0, 0.6 - 0.03 * f64::from(row));
+                let r = fan.row(&d0, &du);
+                for u in 0..1280u32 {
+                    let uf = f64::from(u);
+                    let a = cone.intersect(&origin, &(d0 + du * uf), 0.05, 400.0);
+                    let b = r.intersect(uf, 0.05, 400.0);
+                    match (a, b) {
+                        (None, None) => {}
+                        (Some((ta, sa)), Some((tb, sb))) => {
+                            assert!((ta - tb).abs() < 1e-9 * ta.max(1.0), "{ta} {tb}");
+                            assert_eq!(sa, sb);
+                            hits += 1;
+                        }
+                        _ => panic!("row {row} u {u}: {a:?} vs {b:?}"),
+                    }
+                }
+            }
+        }
+        assert!(hits > 1000, "{hits}");
     }
 
     #[test]

@@ -4,17 +4,19 @@
 //!
 //! Speed comes from: rays whose camera-frame z is 1 (so the hit distance *is* the depth), a
 //! screen-space bounding rectangle per object (only pixels inside it test that object), an
-//! analytic ray / truncated-cone test, an orthographic sun shadow map built once per world
-//! (a lookup per pixel instead of shadow rays), precomputed noise tables, a gamma table, and
-//! row bands rendered on a few named threads.
+//! analytic ray / truncated-cone test prepared per frame and row (a few multiply-adds per
+//! pixel), an orthographic sun shadow map built once per world and stored in tiles (a lookup
+//! per pixel instead of shadow rays; empty tiles end at a small index), precomputed noise
+//! tables, a gamma table, shading in `f32` with 32-bit integer indices, and row bands rendered
+//! on a few named threads.
 
 use nalgebra::{Isometry3, Point3, Vector3};
 
-use super::geometry::{ConeSurface, TruncatedCone, derive_seed, mix64};
+use super::geometry::{ConeFan, ConeSurface, TruncatedCone, derive_seed, mix64};
 use super::parallel::run_jobs;
 use super::scenario::Surface;
-use super::texture::{Textures, hash_unit};
-use super::world::World;
+use super::texture::{Textures, floor_i32, hash_unit};
+use super::world::{Road, World};
 use crate::frame::CameraIntrinsics;
 
 /// Rays are traced up to this depth (m); beyond is sky / haze.
@@ -37,24 +39,80 @@ enum PrimKind {
 struct Prim {
     cone: TruncatedCone,
     kind: PrimKind,
+    shade: ConeShade,
 }
 
+type V3 = Vector3<f32>;
+
+/// A cone in `f32`, for shading (normals and texture coordinates).
+#[derive(Clone, Copy, Debug)]
+struct ConeShade {
+    a: V3,
+    axis: V3,
+    across1: V3,
+    across2: V3,
+    slope: f32,
+    length_m: f32,
+    radius_a_m: f32,
+    radius_b_m: f32,
+}
+
+impl ConeShade {
+    fn new(c: &TruncatedCone) -> Self {
+        Self {
+            a: c.a.coords.cast(),
+            axis: c.axis.cast(),
+            across1: c.across1.cast(),
+            across2: c.across2.cast(),
+            slope: ((c.radius_b_m - c.radius_a_m) / c.length_m) as f32,
+            length_m: c.length_m as f32,
+            radius_a_m: c.radius_a_m as f32,
+            radius_b_m: c.radius_b_m as f32,
+        }
+    }
+
+    /// Outward unit normal of `surface` at `p` (see [`TruncatedCone::normal_at`]).
+    #[inline]
+    fn normal_at(&self, p: &V3, surface: ConeSurface) -> V3 {
+        match surface {
+            ConeSurface::CapA => -self.axis,
+            ConeSurface::CapB => self.axis,
+            ConeSurface::Side => {
+                let w = p - self.a;
+                let q = w - self.axis * w.dot(&self.axis);
+                let n = q.norm();
+                if n < 1e-12 {
+                    return self.across1;
+                }
+                (q / n - self.axis * self.slope).normalize()
+            }
+        }
+    }
+}
+
+/// Side of a shadow map tile (texels); a power of two, so tile and texel indices are shifts.
+const SHADOW_TILE: usize = 16;
+/// A stored tile holds its texels plus a one-texel apron to the right and below, so the 2x2
+/// filter never reads two tiles.
+const SHADOW_TILE_SPAN: usize = SHADOW_TILE + 1;
+const SHADOW_EMPTY: u32 = u32::MAX;
+
 /// An orthographic depth map seen from the sun: for each texel the highest occluder along
-/// the sun direction.
+/// the sun direction. Stored in tiles, only those with an occluder: most of the ground casts
+/// nothing, so most lookups end at the small tile index (which stays in the caches).
 #[derive(Clone, Debug)]
 struct ShadowMap {
-    e1: Vector3<f64>,
-    e2: Vector3<f64>,
-    towards_sun: Vector3<f64>,
-    min: [f64; 2],
-    texel_m: f64,
-    w: usize,
-    h: usize,
-    /// Coordinate along `towards_sun` of the lowest possible occluder (m).
-    s_base: f64,
+    /// The lookup in `f32`: texel `x = (p . e1 - min[0]) / texel_m`, `y` likewise, and a
+    /// point's own depth `p . towards_sun / SHADOW_STEP_M + own_offset` in the texels' units.
+    lookup: ShadowLookup,
+    /// Tiles across.
+    tiles_x: usize,
+    /// Per tile, the offset of its `SHADOW_TILE_SPAN`^2 texels in `texels`, or `SHADOW_EMPTY`
+    /// where none of them has an occluder.
+    tile_offset: Vec<u32>,
     /// Highest occluder along `towards_sun`, `1 + (s - s_base) / SHADOW_STEP_M` rounded up;
     /// `0` where nothing casts a shadow. 16 bits keep the map small enough for the caches.
-    occluder: Vec<u16>,
+    texels: Vec<u16>,
 }
 
 impl ShadowMap {
@@ -82,15 +140,10 @@ impl ShadowMap {
         }
         if prims.is_empty() {
             return Self {
-                e1,
-                e2,
-                towards_sun: s,
-                min: [0.0, 0.0],
-                s_base: 0.0,
-                texel_m: 1.0,
-                w: 0,
-                h: 0,
-                occluder: Vec::new(),
+                lookup: ShadowLookup::new([&e1, &e2, &s], [0.0, 0.0], 1.0, [0, 0], 0.0),
+                tiles_x: 0,
+                tile_offset: Vec::new(),
+                texels: Vec::new(),
             };
         }
         let mut texel_m = SHADOW_TEXEL_M;
@@ -127,49 +180,120 @@ impl ShadowMap {
                 }
             }
         }
+        let (tiles_x, tile_offset, texels) = Self::tile(&occluder, w, h);
         Self {
-            e1,
-            e2,
-            towards_sun: s,
-            min: lo,
-            s_base,
-            texel_m,
-            w,
-            h,
-            occluder,
+            lookup: ShadowLookup::new([&e1, &e2, &s], lo, texel_m, [w, h], s_base),
+            tiles_x,
+            tile_offset,
+            texels,
         }
+    }
+
+    /// Splits a dense `w * h` map into tiles with aprons, keeping only those with an occluder.
+    fn tile(occluder: &[u16], w: usize, h: usize) -> (usize, Vec<u32>, Vec<u16>) {
+        // Lookups read texels (ix, iy) .. (ix + 1, iy + 1) with ix < w - 1, iy < h - 1.
+        let tiles_x = (w.saturating_sub(1)).div_ceil(SHADOW_TILE);
+        let tiles_y = (h.saturating_sub(1)).div_ceil(SHADOW_TILE);
+        let mut tile_offset = vec![SHADOW_EMPTY; tiles_x * tiles_y];
+        let mut texels = Vec::new();
+        let mut tile = [0u16; SHADOW_TILE_SPAN * SHADOW_TILE_SPAN];
+        for ty in 0..tiles_y {
+            for tx in 0..tiles_x {
+                tile.fill(0);
+                let mut any = false;
+                for ly in 0..SHADOW_TILE_SPAN {
+                    let y = ty * SHADOW_TILE + ly;
+                    if y >= h {
+                        break;
+                    }
+                    for lx in 0..SHADOW_TILE_SPAN {
+                        let x = tx * SHADOW_TILE + lx;
+                        if x >= w {
+                            break;
+                        }
+                        let o = occluder[y * w + x];
+                        tile[ly * SHADOW_TILE_SPAN + lx] = o;
+                        any |= o != 0;
+                    }
+                }
+                if any {
+                    tile_offset[ty * tiles_x + tx] = texels.len() as u32;
+                    texels.extend_from_slice(&tile);
+                }
+            }
+        }
+        (tiles_x, tile_offset, texels)
     }
 
     /// Fraction (0..=1) of sun light reaching `p`.
     #[inline]
-    fn light(&self, p: &Point3<f64>) -> f32 {
-        if self.w < 2 || self.h < 2 {
+    fn light(&self, p: &V3) -> f32 {
+        let l = &self.lookup;
+        let x = (p.dot(&l.e1) - l.min[0]) * l.inv_texel;
+        let y = (p.dot(&l.e2) - l.min[1]) * l.inv_texel;
+        // Written so that NaN is outside too.
+        if !(x >= 0.0 && y >= 0.0 && x < l.x_max && y < l.y_max) {
             return 1.0;
         }
-        let inv = 1.0 / self.texel_m;
-        let x = (p.coords.dot(&self.e1) - self.min[0]) * inv;
-        let y = (p.coords.dot(&self.e2) - self.min[1]) * inv;
-        if x < 0.0 || y < 0.0 || x >= (self.w - 1) as f64 || y >= (self.h - 1) as f64 {
+        // 2x2 percentage-closer filtering (soft, unjagged edges) inside one tile.
+        let (ix, iy) = (floor_i32(x) as usize, floor_i32(y) as usize);
+        let offset = self.tile_offset[(iy / SHADOW_TILE) * self.tiles_x + ix / SHADOW_TILE];
+        if offset == SHADOW_EMPTY {
+            // No occluder in any of the four texels: fully lit, as the filter would say.
             return 1.0;
         }
-        // 2x2 percentage-closer filtering (soft, unjagged edges); the two rows are two cache
-        // lines at most.
-        let (ix, iy) = (x as usize, y as usize);
-        let (tx, ty) = ((x - ix as f64) as f32, (y - iy as f64) as f32);
-        let own =
-            (p.coords.dot(&self.towards_sun) + 0.04 - self.s_base) * (1.0 / SHADOW_STEP_M) + 1.0;
-        let i = iy * self.w + ix;
+        let (tx, ty) = (x - ix as f32, y - iy as f32);
+        // At least 0, so that an empty texel (0) never shadows: a point further from the sun
+        // than every occluder is lit.
+        let own = (p.dot(&l.towards_sun) * (1.0 / SHADOW_STEP_M as f32) + l.own_offset).max(0.0);
+        let i = offset as usize + (iy % SHADOW_TILE) * SHADOW_TILE_SPAN + ix % SHADOW_TILE;
         let lit = |j: usize| {
-            if f64::from(self.occluder[j]) > own {
+            if f32::from(self.texels[j]) > own {
                 0.0f32
             } else {
                 1.0
             }
         };
-        let (a, b, c, d) = (lit(i), lit(i + 1), lit(i + self.w), lit(i + self.w + 1));
+        let span = SHADOW_TILE_SPAN;
+        let (a, b, c, d) = (lit(i), lit(i + 1), lit(i + span), lit(i + span + 1));
         let top = a + (b - a) * tx;
         let bottom = c + (d - c) * tx;
         top + (bottom - top) * ty
+    }
+}
+
+#[derive(Clone, Debug)]
+struct ShadowLookup {
+    e1: V3,
+    e2: V3,
+    towards_sun: V3,
+    min: [f32; 2],
+    inv_texel: f32,
+    /// Lookups need `x < x_max`, `y < y_max` (the 2x2 filter reads one texel further).
+    x_max: f32,
+    y_max: f32,
+    own_offset: f32,
+}
+
+impl ShadowLookup {
+    /// `basis`: `e1`, `e2`, `towards_sun`; `size`: texels across and down.
+    fn new(
+        basis: [&Vector3<f64>; 3],
+        min: [f64; 2],
+        texel_m: f64,
+        size: [usize; 2],
+        s_base: f64,
+    ) -> Self {
+        Self {
+            e1: basis[0].cast(),
+            e2: basis[1].cast(),
+            towards_sun: basis[2].cast(),
+            min: [min[0] as f32, min[1] as f32],
+            inv_texel: (1.0 / texel_m) as f32,
+            x_max: size[0] as f32 - 1.0,
+            y_max: size[1] as f32 - 1.0,
+            own_offset: ((0.04 - s_base) / SHADOW_STEP_M + 1.0) as f32,
+        }
     }
 }
 
@@ -189,16 +313,19 @@ impl Scene {
             prims.push(Prim {
                 cone: log.cone,
                 kind: PrimKind::Log(i),
+                shade: ConeShade::new(&log.cone),
             });
         }
         for tree in &world.trees {
             prims.push(Prim {
                 cone: tree.trunk,
                 kind: PrimKind::Trunk,
+                shade: ConeShade::new(&tree.trunk),
             });
             prims.push(Prim {
                 cone: tree.crown,
                 kind: PrimKind::Crown,
+                shade: ConeShade::new(&tree.crown),
             });
         }
         let shadow = ShadowMap::build(&prims, world.sun.towards_sun);
@@ -266,11 +393,12 @@ impl Gamma {
 
     #[inline]
     fn encode(&self, x: f32) -> u8 {
+        // Both indices are >= 0 (floor_i32 of a non-negative number).
         if x < 1.0 {
-            self.low[(x.max(0.0) * GAMMA_LOW as f32) as usize]
+            self.low[floor_i32(x.max(0.0) * GAMMA_LOW as f32) as usize]
         } else {
-            let j = (x - 1.0) * (GAMMA_HIGH as f32 / (GAMMA_HIGH_MAX - 1.0));
-            self.high[(j as usize).min(GAMMA_HIGH - 1)]
+            let j = floor_i32((x - 1.0) * (GAMMA_HIGH as f32 / (GAMMA_HIGH_MAX - 1.0)));
+            self.high[j.min(GAMMA_HIGH as i32 - 1) as usize]
         }
     }
 }
@@ -327,13 +455,28 @@ impl Renderer {
             .iter()
             .map(|p| screen_rect(&p.cone, &camera_from_world, intrinsics))
             .collect();
+        let origin = Point3::from(world_from_camera.translation.vector);
+        let fans: Vec<ConeFan> = scene.prims.iter().map(|p| p.cone.fan(&origin)).collect();
         let exposure = 1.25 * (1.0 + 0.08 * (hash_unit(mix64(frame_seed ^ 0xE7)) - 0.5));
+        // Vignetting 1 - 0.18 r^2, split into row and column parts.
+        let vig_u: Vec<f32> = (0..w)
+            .map(|u| {
+                let nu = (u as f64 - intrinsics.cx) / intrinsics.cx.max(1.0);
+                (0.18 * nu * nu) as f32
+            })
+            .collect();
         let ctx = FrameCtx {
             world,
             scene,
             intrinsics,
             world_from_camera,
             rects: &rects,
+            fans: &fans,
+            vig_u: &vig_u,
+            origin: origin.coords.cast(),
+            towards_sun: world.sun.towards_sun.cast(),
+            sun_strength: world.sun.strength as f32,
+            road: world.road.as_ref().map(RoadF32::new),
             frame_seed,
             exposure,
         };
@@ -366,6 +509,7 @@ impl Renderer {
         let rot = ctx.world_from_camera.rotation;
         let origin = Point3::from(ctx.world_from_camera.translation.vector);
         let du = rot * Vector3::new(1.0 / k.fx, 0.0, 0.0);
+        let du_f: V3 = du.cast();
         // Objects whose rectangle meets this band.
         let band_prims: Vec<(usize, [usize; 4])> = ctx
             .rects
@@ -373,13 +517,6 @@ impl Renderer {
             .enumerate()
             .filter_map(|(i, r)| r.map(|r| (i, r)))
             .filter(|(_, r)| r[3] >= v0 && r[1] < v0 + rows)
-            .collect();
-        // Vignetting 1 - 0.18 r^2, split into row and column parts.
-        let vig_u: Vec<f32> = (0..w)
-            .map(|u| {
-                let nu = (u as f64 - k.cx) / k.cx.max(1.0);
-                (0.18 * nu * nu) as f32
-            })
             .collect();
         let mut t_best = vec![0.0f64; w];
         let mut hit = vec![HIT_SKY; w];
@@ -389,24 +526,24 @@ impl Renderer {
             let row_dir0 = rot * Vector3::new(-k.cx / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
             let nv = (v as f64 - k.cy) / k.cy.max(1.0);
             let vig_row = (1.0 - 0.18 * nv * nv) as f32;
-            for u in 0..w {
-                let d = row_dir0 + du * u as f64;
-                if let Some(t) = ctx.world.ground.intersect(&origin, &d, FAR_M) {
-                    t_best[u] = t;
-                    hit[u] = HIT_GROUND;
+            ctx.world
+                .ground
+                .intersect_row(&origin, &row_dir0, &du, FAR_M, &mut t_best);
+            for (t, hit) in t_best.iter_mut().zip(hit.iter_mut()) {
+                if t.is_nan() {
+                    *t = FAR_M;
+                    *hit = HIT_SKY;
                 } else {
-                    t_best[u] = FAR_M;
-                    hit[u] = HIT_SKY;
+                    *hit = HIT_GROUND;
                 }
             }
             for &(pi, rect) in &band_prims {
                 if v < rect[1] || v > rect[3] {
                     continue;
                 }
-                let cone = &ctx.scene.prims[pi].cone;
+                let cone = ctx.fans[pi].row(&row_dir0, &du);
                 for u in rect[0]..=rect[2] {
-                    let d = row_dir0 + du * u as f64;
-                    if let Some((t, s)) = cone.intersect(&origin, &d, NEAR_M, t_best[u]) {
+                    if let Some((t, s)) = cone.intersect(f64::from(u as u32), NEAR_M, t_best[u]) {
                         t_best[u] = t;
                         hit[u] = pi as u32;
                         surface[u] = s;
@@ -414,13 +551,16 @@ impl Renderer {
                 }
             }
             let row_off = r * w;
+            let d0: V3 = row_dir0.cast();
+            let pixel0 = (v * w) as u64;
             for u in 0..w {
-                let d = row_dir0 + du * u as f64;
+                let d = d0 + du_f * (u as u32) as f32;
                 let i = row_off + u;
                 let (shade, depth, id) = if hit[u] == HIT_SKY {
                     (self.sky(ctx, &d), 0.0, 0)
                 } else {
-                    let p = origin + d * t_best[u];
+                    let t = t_best[u] as f32;
+                    let p = ctx.origin + d * t;
                     let (mut shade, id) = if hit[u] == HIT_GROUND {
                         (self.ground(ctx, &p), 0)
                     } else {
@@ -428,20 +568,20 @@ impl Renderer {
                         self.object(ctx, prim, &p, surface[u])
                     };
                     // Aerial perspective.
-                    let dist = t_best[u] * d.norm();
-                    let haze = (dist / (dist + 220.0)) as f32;
+                    let dist = t * d.norm();
+                    let haze = dist / (dist + 220.0);
                     for (c, hz) in shade.rgb.iter_mut().zip(HAZE_RGB) {
                         *c += (hz - *c) * haze;
                     }
                     shade.matchability *= 1.0 - haze;
-                    (shade, t_best[u] as f32, id)
+                    (shade, t, id)
                 };
                 job.depth[i] = depth;
                 job.mask[i] = id;
                 job.matchability[i] = (shade.matchability.clamp(0.0, 1.0) * 255.0) as u8;
                 // Exposure, vignetting, filmic roll-off + gamma (one table), sensor noise.
-                let gain = ctx.exposure * (vig_row - vig_u[u]);
-                let hsh = mix64(ctx.frame_seed ^ ((v * w + u) as u64).wrapping_mul(0x9E37_79B9));
+                let gain = ctx.exposure * (vig_row - ctx.vig_u[u]);
+                let hsh = mix64(ctx.frame_seed ^ (pixel0 + u as u64).wrapping_mul(0x9E37_79B9));
                 let px = &mut job.rgb[i * 3..i * 3 + 3];
                 for (c, (out, &lin)) in px.iter_mut().zip(&shade.rgb).enumerate() {
                     let noise = ((hsh >> (c * 16)) & 7) as i16 - 3;
@@ -451,10 +591,10 @@ impl Renderer {
         }
     }
 
-    fn sky(&self, ctx: &FrameCtx<'_>, d: &Vector3<f64>) -> Shade {
-        let n = d.normalize();
+    fn sky(&self, ctx: &FrameCtx<'_>, d: &V3) -> Shade {
+        let n = d * (1.0 / d.norm());
         let e = n.z.max(0.0);
-        let t = e.sqrt() as f32;
+        let t = e.sqrt();
         let horizon = [0.80f32, 0.85, 0.92];
         let zenith = [0.25f32, 0.42, 0.80];
         let mut rgb = [0.0f32; 3];
@@ -464,14 +604,14 @@ impl Renderer {
         // Clouds on a plane above.
         if n.z > 0.02 {
             let s = 60.0 / (n.z + 0.1);
-            let cloud = self.textures.patches.sample(n.x * s, n.y * s);
+            let cloud = self.textures.patches.sample_f32(n.x * s, n.y * s);
             let c = ((cloud - 0.55) * 3.0).clamp(0.0, 1.0);
             for v in &mut rgb {
                 *v += (0.95 - *v) * c;
             }
         }
         // Sun glow.
-        let glow = n.dot(&ctx.world.sun.towards_sun).max(0.0).powi(64) as f32;
+        let glow = n.dot(&ctx.towards_sun).max(0.0).powi(64);
         for v in &mut rgb {
             *v = (*v + glow) * 1.1;
         }
@@ -481,21 +621,19 @@ impl Renderer {
         }
     }
 
-    fn light(
-        ctx: &FrameCtx<'_>,
-        p: &Point3<f64>,
-        n: &Vector3<f64>,
-        albedo: [f32; 3],
-    ) -> ([f32; 3], f32) {
-        let sun = &ctx.world.sun;
-        let cos = n.dot(&sun.towards_sun).max(0.0) as f32;
+    // Inlined always: as a call it returned its result through memory, and the reloads right
+    // after the call were the hottest instructions of the frame in a profile.
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
+    fn light(ctx: &FrameCtx<'_>, p: &V3, n: &V3, albedo: [f32; 3]) -> ([f32; 3], f32) {
+        let cos = n.dot(&ctx.towards_sun).max(0.0);
         let lit = if cos > 0.0 {
             ctx.scene.shadow.light(&(p + n * 0.03))
         } else {
             0.0
         };
-        let direct = cos * lit * sun.strength as f32;
-        let sky = 0.55 + 0.45 * n.z as f32;
+        let direct = cos * lit * ctx.sun_strength;
+        let sky = 0.55 + 0.45 * n.z;
         let mut rgb = [0.0f32; 3];
         for c in 0..3 {
             rgb[c] = albedo[c] * (SUN_RGB[c] * direct + SKY_LIGHT_RGB[c] * sky * 1.6);
@@ -505,19 +643,18 @@ impl Renderer {
         (rgb, 0.35 + 0.65 * brightness)
     }
 
-    fn ground(&self, ctx: &FrameCtx<'_>, p: &Point3<f64>) -> Shade {
+    fn ground(&self, ctx: &FrameCtx<'_>, p: &V3) -> Shade {
         let tex = &self.textures;
         let (x, y) = (p.x, p.y);
-        let patch = tex.patches.sample(x * 42.0, y * 42.0);
-        let grain = tex.grain.sample_nearest(x * 300.0, y * 300.0);
+        let patch = tex.patches.sample_f32(x * 42.0, y * 42.0);
+        let grain = tex.grain.sample_nearest_f32(x * 300.0, y * 300.0);
         let on_road = ctx
-            .world
             .road
             .as_ref()
-            .is_some_and(|r| r.edge_distance_m(x, y) + f64::from(patch - 0.5) * 0.7 < 0.0);
+            .is_some_and(|r| r.edge_distance_m(x, y) + (patch - 0.5) * 0.7 < 0.0);
         let (albedo, texture) = if on_road {
-            let fine = tex.grain.sample(x * 90.0, y * 90.0);
-            let g = 0.5 + 0.8 * grain * fine.mul_add(0.6, 0.4);
+            let fine = tex.grain.sample_f32(x * 90.0, y * 90.0);
+            let g = 0.5 + 0.8 * grain * (fine * 0.6 + 0.4);
             let tone = 0.8 + 0.4 * patch;
             ([0.29 * g * tone, 0.275 * g * tone, 0.25 * g * tone], 0.95)
         } else {
@@ -539,7 +676,7 @@ impl Renderer {
                 }
                 Surface::Forest => {
                     let g = 0.45 + 1.0 * grain;
-                    let moss_patch = tex.patches.sample(x * 17.0 + 200.0, y * 17.0);
+                    let moss_patch = tex.patches.sample_f32(x * 17.0 + 200.0, y * 17.0);
                     let moss = ((moss_patch - 0.58) * 4.0).clamp(0.0, 1.0);
                     let tone = 0.7 + 0.6 * patch;
                     let litter = [0.24 * tone, 0.16 * tone, 0.095 * tone];
@@ -555,7 +692,7 @@ impl Renderer {
                 }
             }
         };
-        let n = ctx.world.ground.normal(x, y);
+        let n = ctx.world.ground.normal_f32(x, y);
         let (rgb, light) = Self::light(ctx, p, &n, albedo);
         Shade {
             rgb,
@@ -567,25 +704,26 @@ impl Renderer {
         &self,
         ctx: &FrameCtx<'_>,
         prim: &Prim,
-        p: &Point3<f64>,
+        p: &V3,
         surface: ConeSurface,
     ) -> (Shade, u16) {
+        const AROUND: f32 = 512.0 / std::f32::consts::TAU;
         let tex = &self.textures;
-        let cone = &prim.cone;
+        let cone = &prim.shade;
         let n = cone.normal_at(p, surface);
         let w = p - cone.a;
         let h = w.dot(&cone.axis);
         let (albedo, texture, id) = match prim.kind {
             PrimKind::Log(i) => {
                 let log = &ctx.world.logs[i];
-                let off = log.texture_offset;
+                let off = log.texture_offset as f32;
                 match surface {
                     ConeSurface::Side => {
                         let q = w - cone.axis * h;
                         let theta = q.dot(&cone.across2).atan2(q.dot(&cone.across1));
-                        let around = theta * (512.0 / std::f64::consts::TAU);
-                        let fibre = tex.grain.sample(around, h * 40.0 + off);
-                        let patch = tex.patches.sample(around * 0.25 + off, h * 12.0);
+                        let around = theta * AROUND;
+                        let fibre = tex.grain.sample_f32(around, h * 40.0 + off);
+                        let patch = tex.patches.sample_f32(around * 0.25 + off, h * 12.0);
                         let g = 0.4 + 0.95 * fibre;
                         let tone = 0.8 + 0.4 * patch;
                         // Bark knocked off here and there shows light wood.
@@ -607,15 +745,13 @@ impl Renderer {
                         };
                         let q = w - cone.axis * centre_h;
                         let rho = q.norm();
-                        let rel = (rho / r_cap.max(1e-6)) as f32;
-                        let wobble = tex.patches.sample(
+                        let rel = rho / r_cap.max(1e-6);
+                        let wobble = tex.patches.sample_f32(
                             q.dot(&cone.across1) * 300.0 + off,
                             q.dot(&cone.across2) * 300.0,
                         );
                         let ring = 0.5
-                            + 0.5
-                                * ((rho * 160.0 * std::f64::consts::TAU) as f32 + wobble * 6.0)
-                                    .sin();
+                            + 0.5 * (rho * (160.0 * std::f32::consts::TAU) + wobble * 6.0).sin();
                         let e = log.end_rgb;
                         let heart = if rel < 0.6 {
                             [1.0, 0.72, 0.62]
@@ -636,8 +772,8 @@ impl Renderer {
             PrimKind::Trunk => {
                 let q = w - cone.axis * h;
                 let theta = q.dot(&cone.across2).atan2(q.dot(&cone.across1));
-                let around = theta * (512.0 / std::f64::consts::TAU);
-                let g = 0.45 + 0.9 * tex.grain.sample(around, h * 30.0 + p.x * 7.0);
+                let around = theta * AROUND;
+                let g = 0.45 + 0.9 * tex.grain.sample_f32(around, h * 30.0 + p.x * 7.0);
                 ([0.21 * g, 0.165 * g, 0.13 * g], 0.8, 0)
             }
             PrimKind::Crown => {
@@ -645,8 +781,8 @@ impl Renderer {
                     + 1.0
                         * tex
                             .grain
-                            .sample(p.x * 60.0 + p.z * 20.0, p.y * 60.0 + p.z * 20.0);
-                let tone = 0.7 + 0.6 * tex.patches.sample(p.x * 20.0, p.y * 20.0 + p.z * 9.0);
+                            .sample_f32(p.x * 60.0 + p.z * 20.0, p.y * 60.0 + p.z * 20.0);
+                let tone = 0.7 + 0.6 * tex.patches.sample_f32(p.x * 20.0, p.y * 20.0 + p.z * 9.0);
                 (
                     [0.055 * g * tone, 0.10 * g * tone, 0.045 * g * tone],
                     0.5,
@@ -674,8 +810,54 @@ struct FrameCtx<'a> {
     intrinsics: &'a CameraIntrinsics,
     world_from_camera: &'a Isometry3<f64>,
     rects: &'a [Option<[usize; 4]>],
+    /// Per object, its ray test prepared for this frame's camera position.
+    fans: &'a [ConeFan],
+    /// The column part of the vignetting.
+    vig_u: &'a [f32],
+    /// Camera position, sun direction, sun strength and road in `f32` for shading.
+    origin: V3,
+    towards_sun: V3,
+    sun_strength: f32,
+    road: Option<RoadF32>,
     frame_seed: u64,
     exposure: f32,
+}
+
+/// [`Road`] in `f32` with its direction normalised once.
+#[derive(Clone, Copy, Debug)]
+struct RoadF32 {
+    from: [f32; 2],
+    /// Unit direction (zero for a zero-length road) and length.
+    dir: [f32; 2],
+    len_m: f32,
+    half_width_m: f32,
+}
+
+impl RoadF32 {
+    fn new(r: &Road) -> Self {
+        let (dx, dy) = (r.to[0] - r.from[0], r.to[1] - r.from[1]);
+        let len = (dx * dx + dy * dy).sqrt();
+        let dir = if len > 0.0 {
+            [(dx / len) as f32, (dy / len) as f32]
+        } else {
+            [0.0, 0.0]
+        };
+        Self {
+            from: [r.from[0] as f32, r.from[1] as f32],
+            dir,
+            len_m: len as f32,
+            half_width_m: (r.width_m / 2.0) as f32,
+        }
+    }
+
+    /// Signed distance from the road edge (negative on the road), as [`Road::edge_distance_m`].
+    #[inline]
+    fn edge_distance_m(&self, x: f32, y: f32) -> f32 {
+        let (rx, ry) = (x - self.from[0], y - self.from[1]);
+        let along = (rx * self.dir[0] + ry * self.dir[1]).clamp(0.0, self.len_m);
+        let (ex, ey) = (rx - self.dir[0] * along, ry - self.dir[1] * along);
+        (ex * ex + ey * ey).sqrt() - self.half_width_m
+    }
 }
 
 struct BandJob<'a> {
@@ -845,9 +1027,10 @@ mod tests {
         let centre = Point3::new(0.0, 0.0, 0.175);
         let t = centre.z / sun.z;
         let shadowed = centre - sun * t;
-        assert!(scene.shadow.light(&shadowed) < 0.01);
-        assert!(scene.shadow.light(&Point3::new(5.0, 5.0, 0.0)) > 0.99);
+        let light = |p: Point3<f64>| scene.shadow.light(&p.coords.cast());
+        assert!(light(shadowed) < 0.01);
+        assert!(light(Point3::new(5.0, 5.0, 0.0)) > 0.99);
         // The log's own top is lit.
-        assert!(scene.shadow.light(&Point3::new(0.0, 0.0, 0.35 + 0.03)) > 0.99);
+        assert!(light(Point3::new(0.0, 0.0, 0.35 + 0.03)) > 0.99);
     }
 }

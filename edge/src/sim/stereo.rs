@@ -12,12 +12,14 @@
 //! 4. **Range limits** and **holes** where the image has too little texture to match (sky,
 //!    smooth cut faces in shadow, dark shadows), in blobs, plus rare random dropouts.
 
-use rand::{RngExt, SeedableRng};
+use std::convert::Infallible;
+
+use rand::{RngExt, SeedableRng, TryRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
+use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::geometry::derive_seed;
+use super::geometry::{derive_seed, mix64};
 use super::parallel::run_jobs;
 use super::texture::Textures;
 use crate::frame::CameraIntrinsics;
@@ -124,7 +126,7 @@ pub fn measure_depth(
         out_m.fill(0.0);
         return;
     }
-    let fb = intrinsics.fx * params.baseline_m;
+    let fb = (intrinsics.fx * params.baseline_m) as f32;
     let block = params.block_px.max(1) as usize;
     let (bw, bh) = (w.div_ceil(block), h.div_ceil(block));
     let mut block_rng = ChaCha8Rng::seed_from_u64(derive_seed(frame_seed, &[0xB10C]));
@@ -134,116 +136,160 @@ pub fn measure_depth(
     let sigma = params.disparity_sigma_px as f32;
     let s_white = sigma * (1.0 - params.correlated_fraction as f32).sqrt();
     let s_block = sigma * (params.correlated_fraction as f32).sqrt();
+    // The per-pixel path runs in f32 (the depth is f32 anyway).
+    let p_fly = params.flying_pixel_probability as f32;
+    let p_drop = params.dropout_probability as f32;
+    let rel = params.discontinuity_rel as f32;
+    let (min_range, max_range) = (params.min_range_m as f32, params.max_range_m as f32);
+    let low = params.low_texture_threshold as f32;
+    let far_start = (params.far_holes_from_fraction * params.max_range_m) as f32;
+    let inv_far_span = 1.0 / (max_range - far_start).max(1e-6);
     // The hole blobs wander slowly across frames.
-    let blob_scale = 1280.0 / (w as f64 * params.hole_blob_px) * 24.0;
-    let blob_off = (frame_seed % 4096) as f64 * 0.37;
+    let blob_scale = (1280.0 / (w as f64 * params.hole_blob_px) * 24.0) as f32;
+    let blob_off = ((frame_seed % 4096) as f64 * 0.37) as f32;
     let band_rows = 16;
+    // Column -> block column, so the pixel loop has no integer division.
+    let block_col: Vec<usize> = (0..w).map(|u| u / block).collect();
     let jobs: Vec<(usize, &mut [f32])> = out_m.chunks_mut(band_rows * w).enumerate().collect();
+    let pixel_key = derive_seed(frame_seed, &[0x57E0]);
     run_jobs(jobs, threads, |(band, rows)| {
-        let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(frame_seed, &[0x57E0, band as u64]));
         let mut occluded = vec![false; w];
-        let mut disparity = vec![0.0f64; w];
+        let mut disparity = vec![0.0f32; w];
         for (r, row_out) in rows.chunks_mut(w).enumerate() {
             let v = band * band_rows + r;
             let row = &depth_true_m[v * w..(v + 1) * w];
+            let up = (v > 0).then(|| &depth_true_m[(v - 1) * w..v * w]);
+            let down = (v + 1 < h).then(|| &depth_true_m[(v + 1) * w..(v + 2) * w]);
+            let row_m = &matchability[v * w..(v + 1) * w];
+            let block_row = &block_noise[(v / block) * bw..(v / block + 1) * bw];
+            let vf = (v as u32) as f32;
             // 1. Occlusion: scan right to left, keeping the leftmost right-image column that
             // any pixel to the right lands on.
-            let mut min_right = f64::INFINITY;
+            let mut min_right = f32::INFINITY;
             for u in (0..w).rev() {
-                let z = f64::from(row[u]);
+                let z = row[u];
                 let d = if z > 0.0 { fb / z } else { 0.0 };
                 disparity[u] = d;
-                let u_right = u as f64 - d;
+                let u_right = (u as u32) as f32 - d;
                 occluded[u] =
                     params.occlusion_holes && (u_right < 0.0 || u_right > min_right + 0.5);
                 min_right = min_right.min(u_right);
             }
             for u in 0..w {
-                let i = v * w + u;
-                let mut z = f64::from(depth_true_m[i]);
-                // Draw every random number for every pixel, so noise does not shift when a
-                // hole appears elsewhere.
-                let n_white: f32 = rng.sample(StandardNormal);
-                let bits: u64 = rng.random();
-                let r_fly = (bits & 0xFFFF_FFFF) as f64 / 4_294_967_296.0;
-                let r_drop = (bits >> 32) as f64 / 4_294_967_296.0;
+                let mut z = row[u];
                 if z <= 0.0 || occluded[u] {
                     row_out[u] = 0.0;
                     continue;
                 }
+                // Every pixel's random numbers come from its own counter-based stream, so
+                // noise does not shift when a hole appears elsewhere, and a pixel's draws do
+                // not depend on the order pixels are visited in.
+                let mut rng = PixelRng::new(pixel_key, (v * w + u) as u64);
+                let bits = rng.next();
+                let n_white: f32 = StandardNormal.sample(&mut rng);
+                let r_fly = unit_f32(bits as u32);
+                let r_drop = unit_f32((bits >> 32) as u32);
                 // 2. Flying pixels.
-                if r_fly < params.flying_pixel_probability {
-                    let mut other = 0.0f64;
+                let mut moved = false;
+                if r_fly < p_fly {
+                    let mut other = 0.0f32;
                     let mut best_jump = 0.0;
                     let neighbours = [
-                        (u > 0).then(|| i - 1),
-                        (u + 1 < w).then(|| i + 1),
-                        (v > 0).then(|| i - w),
-                        (v + 1 < h).then(|| i + w),
+                        if u > 0 { row[u - 1] } else { 0.0 },
+                        if u + 1 < w { row[u + 1] } else { 0.0 },
+                        up.map_or(0.0, |r| r[u]),
+                        down.map_or(0.0, |r| r[u]),
                     ];
-                    for j in neighbours.into_iter().flatten() {
-                        let zn = f64::from(depth_true_m[j]);
+                    for zn in neighbours {
                         // |zn - z| > rel * min(z, zn), without a division.
                         let jump = (zn - z).abs();
-                        if zn > 0.0
-                            && jump > params.discontinuity_rel * z.min(zn)
-                            && jump > best_jump
-                        {
+                        if zn > 0.0 && jump > rel * z.min(zn) && jump > best_jump {
                             best_jump = jump;
                             other = zn;
                         }
                     }
                     if other > 0.0 {
                         // Mix fraction from the same draw, rescaled to 0.15..0.85.
-                        let t = 0.15 + 0.7 * (r_fly / params.flying_pixel_probability);
+                        let t = 0.15 + 0.7 * (r_fly / p_fly);
                         z += (other - z) * t;
+                        moved = true;
                     }
                 }
                 // 3. Disparity noise.
-                let bi = (v / block) * bw + u / block;
-                let dn = s_white * n_white + s_block * block_noise[bi];
-                let d = if other_moved(z, f64::from(depth_true_m[i])) {
-                    fb / z
-                } else {
-                    disparity[u]
-                } + f64::from(dn);
+                let dn = s_white * n_white + s_block * block_row[block_col[u]];
+                let d = if moved { fb / z } else { disparity[u] } + dn;
                 if d <= 1e-6 {
                     row_out[u] = 0.0;
                     continue;
                 }
                 let zm = fb / d;
                 // 4. Range limits, low-texture holes, far holes, dropouts.
-                let out_of_range = zm < params.min_range_m || zm > params.max_range_m;
-                if out_of_range || r_drop < params.dropout_probability {
+                if zm < min_range || zm > max_range || r_drop < p_drop {
                     row_out[u] = 0.0;
                     continue;
                 }
-                let m = f64::from(matchability[i]) / 255.0;
-                let far_start = params.far_holes_from_fraction * params.max_range_m;
+                let m = f32::from(row_m[u]) * (1.0 / 255.0);
                 // The blob noise is only needed where a hole is possible.
-                let maybe_low = m < params.low_texture_threshold * 1.5;
+                let maybe_low = m < low * 1.5;
                 let maybe_far = zm > far_start;
                 let hole = (maybe_low || maybe_far) && {
-                    let blob = f64::from(
-                        textures
-                            .patches
-                            .sample(u as f64 * blob_scale + blob_off, v as f64 * blob_scale),
-                    );
-                    (maybe_low && m < params.low_texture_threshold * (0.5 + blob))
-                        || (maybe_far
-                            && (zm - far_start) / (params.max_range_m - far_start).max(1e-6)
-                                > 1.0 - blob)
+                    let blob = textures
+                        .patches
+                        .sample_f32((u as u32) as f32 * blob_scale + blob_off, vf * blob_scale);
+                    (maybe_low && m < low * (0.5 + blob))
+                        || (maybe_far && (zm - far_start) * inv_far_span > 1.0 - blob)
                 };
-                row_out[u] = if hole { 0.0 } else { zm as f32 };
+                row_out[u] = if hole { 0.0 } else { zm };
             }
         }
     });
 }
 
-/// Whether the flying-pixel step changed the depth (then its disparity must be recomputed).
+/// splitmix64 started from a hash of (key, pixel): a pixel's draws, independent of the order
+/// in which pixels are visited. One or two draws per pixel.
+struct PixelRng(u64);
+
+impl PixelRng {
+    #[inline]
+    fn new(key: u64, pixel: u64) -> Self {
+        Self(mix64(key ^ pixel.wrapping_mul(0xD6E8_FEB8_6659_FD93)))
+    }
+
+    #[inline]
+    fn next(&mut self) -> u64 {
+        let out = mix64(self.0);
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        out
+    }
+}
+
+impl TryRng for PixelRng {
+    type Error = Infallible;
+
+    #[inline]
+    fn try_next_u32(&mut self) -> Result<u32, Infallible> {
+        Ok((self.next() >> 32) as u32)
+    }
+
+    #[inline]
+    fn try_next_u64(&mut self) -> Result<u64, Infallible> {
+        Ok(self.next())
+    }
+
+    fn try_fill_bytes(&mut self, dst: &mut [u8]) -> Result<(), Infallible> {
+        for chunk in dst.chunks_mut(8) {
+            let bytes = self.next().to_le_bytes();
+            chunk.copy_from_slice(&bytes[..chunk.len()]);
+        }
+        Ok(())
+    }
+}
+
+/// `x / 2^32` in `0..1`, rounded down so it stays below 1.
 #[inline]
-fn other_moved(z: f64, original: f64) -> bool {
-    z.to_bits() != original.to_bits()
+fn unit_f32(x: u32) -> f32 {
+    // The top 24 bits: exact in f32.
+    (x >> 8) as f32 * (1.0 / 16_777_216.0)
 }
 
 #[cfg(test)]

@@ -94,6 +94,49 @@ impl NoiseTable {
     }
 }
 
+impl NoiseTable {
+    /// [`NoiseTable::sample`] in `f32` with 32-bit integer arithmetic, for the renderer's
+    /// per-pixel path (float <-> 64-bit integer conversions are slow on baseline x86-64).
+    /// `|x|` and `|y|` must stay below `2^23` (texels).
+    #[inline]
+    pub fn sample_f32(&self, x: f32, y: f32) -> f32 {
+        let (fx, fy) = (floor_i32(x), floor_i32(y));
+        let (tx, ty) = (x - fx as f32, y - fy as f32);
+        let (ix, iy) = ((fx & MASK_I32) as usize, (fy & MASK_I32) as usize);
+        let (ix1, iy1) = ((ix + 1) & MASK, (iy + 1) & MASK);
+        let (row0, row1) = (iy * SIZE, iy1 * SIZE);
+        let a = self.values[row0 + ix];
+        let b = self.values[row0 + ix1];
+        let c = self.values[row1 + ix];
+        let d = self.values[row1 + ix1];
+        let top = a + (b - a) * tx;
+        let bottom = c + (d - c) * tx;
+        top + (bottom - top) * ty
+    }
+
+    /// [`NoiseTable::sample_nearest`] in `f32` (same limits as [`NoiseTable::sample_f32`]).
+    #[inline]
+    pub fn sample_nearest_f32(&self, x: f32, y: f32) -> f32 {
+        let (ix, iy) = (
+            (floor_i32(x) & MASK_I32) as usize,
+            (floor_i32(y) & MASK_I32) as usize,
+        );
+        self.values[iy * SIZE + ix]
+    }
+}
+
+const MASK_I32: i32 = MASK as i32;
+
+/// `floor(x)` as an `i32` for `|x| < 2^22`, in three instructions: adding `1.5 * 2^23` leaves
+/// `x - 0.5` rounded to the nearest integer in the low mantissa bits (no libm call, no
+/// saturation checks). At an exact integer `k` it may return `k - 1` (round half to even); an
+/// interpolation then uses weight 1 on the far corner, which is the same value.
+#[inline]
+pub fn floor_i32(x: f32) -> i32 {
+    const MAGIC: f32 = 12_582_912.0;
+    ((x - 0.5) + MAGIC).to_bits() as i32 - MAGIC.to_bits() as i32
+}
+
 /// `floor` as an integer without a libm call (the baseline x86-64 target has no `roundsd`).
 #[inline]
 pub fn fast_floor(x: f64) -> i64 {
@@ -146,5 +189,46 @@ mod tests {
         assert!(lo >= 0.0 && hi <= 1.0 && hi - lo > 0.99);
         assert!((a.sample(10.25, 3.5) - a.sample(10.25 + 512.0, 3.5 - 512.0)).abs() < 1e-6);
         assert!((a.sample(-0.5, -0.5) - a.sample(511.5, 511.5)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn f32_sampling_matches_f64_sampling() {
+        let a = NoiseTable::new(5, 64, 4);
+        for &(x, y) in &[
+            (0.3f32, 0.6f32),
+            (10.25, 3.5),
+            (-0.5, -0.5),
+            (-1234.75, 517.125),
+            (20_000.3, -9_000.7),
+            (511.999, 0.001),
+        ] {
+            let (xd, yd) = (f64::from(x), f64::from(y));
+            assert!(
+                (a.sample_f32(x, y) - a.sample(xd, yd)).abs() < 1e-4,
+                "{x} {y}"
+            );
+            assert_eq!(
+                a.sample_nearest_f32(x, y).to_bits(),
+                a.sample_nearest(xd, yd).to_bits(),
+                "{x} {y}"
+            );
+        }
+        for x in [
+            -2.5f32,
+            -1.75,
+            -0.25,
+            0.001,
+            0.75,
+            3.5,
+            1e5 + 0.25,
+            -4e6 + 0.5,
+        ] {
+            assert_eq!(floor_i32(x), x.floor() as i32, "{x}");
+        }
+        // Exact integers may land on either side.
+        for x in [-2.0f32, 0.0, 3.0] {
+            let f = floor_i32(x);
+            assert!(f == x as i32 || f == x as i32 - 1, "{x}: {f}");
+        }
     }
 }

@@ -7,6 +7,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::geometry::{TruncatedCone, derive_seed, mix64};
 use super::scenario::{LogLayout, LogSizes, Scenario, Surface};
+use super::texture::floor_i32;
 use super::trajectory::{RoutePath, segment_distance};
 use crate::frame::LogTruth;
 
@@ -20,6 +21,54 @@ pub struct Ground {
     nx: usize,
     ny: usize,
     heights_m: Vec<f64>,
+    /// The same lattice in `f32` for the renderer's per-pixel path.
+    fast: FastLattice,
+}
+
+/// The heightfield lattice in `f32`, indexed with 32-bit integers (float <-> 64-bit integer
+/// conversions are slow on baseline x86-64).
+#[derive(Clone, Debug, Default)]
+struct FastLattice {
+    origin: [f32; 2],
+    inv_cell: f32,
+    /// Largest lattice coordinate a lookup may use (just below the last cell's far edge).
+    g_max: [f32; 2],
+    nx: usize,
+    heights_m: Vec<f32>,
+}
+
+impl FastLattice {
+    /// `(index of the cell's first corner, tx, ty)` at world `(x, y)`.
+    #[inline]
+    fn cell(&self, x: f32, y: f32) -> (usize, f32, f32) {
+        let gx = ((x - self.origin[0]) * self.inv_cell)
+            .max(0.0)
+            .min(self.g_max[0]);
+        let gy = ((y - self.origin[1]) * self.inv_cell)
+            .max(0.0)
+            .min(self.g_max[1]);
+        // Both in 0..=g_max, so the cell is in the lattice.
+        let (ix, iy) = (floor_i32(gx), floor_i32(gy));
+        (
+            iy as usize * self.nx + ix as usize,
+            gx - ix as f32,
+            gy - iy as f32,
+        )
+    }
+
+    #[inline]
+    fn corners(&self, i: usize) -> (f32, f32, f32, f32) {
+        let h = &self.heights_m;
+        (h[i], h[i + 1], h[i + self.nx], h[i + self.nx + 1])
+    }
+
+    #[inline]
+    fn height_m(&self, x: f32, y: f32) -> f32 {
+        let (i, tx, ty) = self.cell(x, y);
+        let (a, b, c, d) = self.corners(i);
+        let top = a + (b - a) * tx;
+        top + (c + (d - c) * tx - top) * ty
+    }
 }
 
 impl Ground {
@@ -32,6 +81,7 @@ impl Ground {
             nx: 0,
             ny: 0,
             heights_m: Vec::new(),
+            fast: FastLattice::default(),
         }
     }
 
@@ -63,6 +113,13 @@ impl Ground {
                 heights_m[y * n + x] = amplitude_m * 1.8 * acc / wsum;
             }
         }
+        let fast = FastLattice {
+            origin: [-half_extent_m as f32, -half_extent_m as f32],
+            inv_cell: (1.0 / cell_m) as f32,
+            g_max: [(n - 1) as f32 - 1e-3, (n - 1) as f32 - 1e-3],
+            nx: n,
+            heights_m: heights_m.iter().map(|&h| h as f32).collect(),
+        };
         Self {
             amplitude_m,
             inv_cell: 1.0 / cell_m,
@@ -70,6 +127,7 @@ impl Ground {
             nx: n,
             ny: n,
             heights_m,
+            fast,
         }
     }
 
@@ -157,6 +215,86 @@ impl Ground {
             t = (self.height_m(p.x, p.y) - origin.z) / dir.z;
         }
         (t > 0.0 && t < t_max).then_some(t)
+    }
+
+    /// [`Ground::intersect`] for a row of rays `d0 + du * u`, `u = 0..t.len()`: writes the
+    /// hit distance, or `f64::NAN` where the ray misses. On a heightfield the fixed-point
+    /// steps run in `f32`, each step one pass over the row, so the rays' dependency chains
+    /// (lookup, divide, lookup, ...) overlap instead of running one after the other.
+    pub fn intersect_row(
+        &self,
+        origin: &Point3<f64>,
+        d0: &Vector3<f64>,
+        du: &Vector3<f64>,
+        t_max: f64,
+        t: &mut [f64],
+    ) {
+        if self.is_flat() {
+            for (u, t) in t.iter_mut().enumerate() {
+                let dz = d0.z + du.z * f64::from(u as u32);
+                *t = if dz >= -1e-9 {
+                    f64::NAN
+                } else {
+                    -origin.z / dz
+                };
+            }
+        } else {
+            // In chunks, so the steps' state stays in a few cache lines.
+            const CHUNK: usize = 64;
+            let f = &self.fast;
+            let (ox, oy, oz) = (origin.x as f32, origin.y as f32, origin.z as f32);
+            let (d0, du) = (d0.cast::<f32>(), du.cast::<f32>());
+            for (c, out) in t.chunks_mut(CHUNK).enumerate() {
+                let n = out.len();
+                let (mut tf, mut dx, mut dy, mut dz) = (
+                    [0.0f32; CHUNK],
+                    [0.0f32; CHUNK],
+                    [0.0f32; CHUNK],
+                    [0.0f32; CHUNK],
+                );
+                for j in 0..n {
+                    let uf = ((c * CHUNK + j) as u32) as f32;
+                    (dx[j], dy[j], dz[j]) = (d0.x + du.x * uf, d0.y + du.y * uf, d0.z + du.z * uf);
+                    tf[j] = if dz[j] >= -1e-6 {
+                        f32::NAN
+                    } else {
+                        -oz / dz[j]
+                    };
+                }
+                for _ in 0..3 {
+                    for j in 0..n {
+                        if tf[j].is_nan() {
+                            continue;
+                        }
+                        let h = f.height_m(ox + dx[j] * tf[j], oy + dy[j] * tf[j]);
+                        tf[j] = (h - oz) / dz[j];
+                    }
+                }
+                for (o, &tf) in out.iter_mut().zip(&tf) {
+                    *o = f64::from(tf);
+                }
+            }
+        }
+        for t in t.iter_mut() {
+            if !(*t > 0.0 && *t < t_max) {
+                *t = f64::NAN;
+            }
+        }
+    }
+
+    /// [`Ground::normal`] in `f32`, for the renderer's per-pixel path.
+    #[inline]
+    pub fn normal_f32(&self, x: f32, y: f32) -> Vector3<f32> {
+        if self.is_flat() {
+            return Vector3::z();
+        }
+        let f = &self.fast;
+        let (i, tx, ty) = f.cell(x, y);
+        let (a, b, c, d) = f.corners(i);
+        let gx = ((b - a) * (1.0 - ty) + (d - c) * ty) * f.inv_cell;
+        let gy = ((c - a) * (1.0 - tx) + (d - b) * tx) * f.inv_cell;
+        let inv = 1.0 / (gx * gx + gy * gy + 1.0).sqrt();
+        Vector3::new(-gx * inv, -gy * inv, inv)
     }
 }
 
@@ -662,5 +800,35 @@ mod tests {
             assert!((p.z - g.height_m(p.x, p.y)).abs() < 2e-3, "{p:?}");
         }
         assert!(g.intersect(&o, &Vector3::new(1.0, 0.0, 0.1), 1e3).is_none());
+    }
+
+    #[test]
+    fn row_intersection_and_normals_match_the_f64_ones() {
+        for g in [Ground::flat(), Ground::heightfield(0.18, 2.5, 80.0, 3)] {
+            let o = Point3::new(12.3, -40.7, 2.1);
+            let du = Vector3::new(0.0018, 0.0002, 0.0001);
+            for row in 0..30 {
+                let d0 = Vector3::new(-1.1, 0.9, 0.2 - 0.05 * f64::from(row));
+                let mut t = vec![0.0; 1280];
+                g.intersect_row(&o, &d0, &du, 400.0, &mut t);
+                for (u, &tr) in t.iter().enumerate() {
+                    let d = d0 + du * u as f64;
+                    match g.intersect(&o, &d, 400.0) {
+                        Some(te) => {
+                            // The fixed-point steps amplify rounding on grazing rays (far
+                            // away), so the tolerance grows with the distance.
+                            let tol = 1e-4 * te.max(1.0) * (te / 10.0).max(1.0);
+                            assert!((tr - te).abs() < tol, "{tr} vs {te}");
+                            let p = o + d * te;
+                            let (n, nf) =
+                                (g.normal(p.x, p.y), g.normal_f32(p.x as f32, p.y as f32));
+                            assert!((n - nf.cast::<f64>()).norm() < 1e-4);
+                        }
+                        // Rays that only just reach the ground within t_max may differ.
+                        None => assert!(tr.is_nan() || tr > 390.0, "{tr}"),
+                    }
+                }
+            }
+        }
     }
 }
