@@ -164,6 +164,7 @@ pub fn camera_frame(
         capture_time_ns,
         source_width: k.width,
         source_height: k.height,
+        source_intrinsics_px: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
         width: w as u32,
         height: h as u32,
         jpeg,

@@ -107,6 +107,9 @@ pub struct CameraFrame {
     /// Size of the camera image the detections refer to (pixels).
     pub source_width: u32,
     pub source_height: u32,
+    /// Pinhole intrinsics of that image: fx, fy, cx, cy (pixels), so that a viewer can place
+    /// the picture in 3D. Scale by `width / source_width` for the JPEG.
+    pub source_intrinsics_px: [f32; 4],
     /// Size of the JPEG (pixels).
     pub width: u32,
     pub height: u32,

@@ -146,6 +146,13 @@ impl WireMessage for CameraFrame {
         image_side("source_height", self.source_height)?;
         image_side("width", self.width)?;
         image_side("height", self.height)?;
+        finite32("source_intrinsics_px", &self.source_intrinsics_px)?;
+        if self.source_intrinsics_px[0] <= 0.0 || self.source_intrinsics_px[1] <= 0.0 {
+            return Err(Invalid::new(
+                "source_intrinsics_px",
+                "focal lengths must be positive",
+            ));
+        }
         // A JPEG starts with SOI (FF D8) and ends with EOI (FF D9); the rest is the viewer's.
         if !(self.jpeg.len() >= 4
             && self.jpeg.starts_with(&[0xFF, 0xD8])
