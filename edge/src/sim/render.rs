@@ -236,13 +236,14 @@ impl ShadowMap {
             return 1.0;
         }
         // 2x2 percentage-closer filtering (soft, unjagged edges) inside one tile.
-        let (ix, iy) = (floor_i32(x) as usize, floor_i32(y) as usize);
+        let (fx, fy) = (floor_i32(x), floor_i32(y));
+        let (ix, iy) = (fx as usize, fy as usize);
         let offset = self.tile_offset[(iy / SHADOW_TILE) * self.tiles_x + ix / SHADOW_TILE];
         if offset == SHADOW_EMPTY {
             // No occluder in any of the four texels: fully lit, as the filter would say.
             return 1.0;
         }
-        let (tx, ty) = (x - ix as f32, y - iy as f32);
+        let (tx, ty) = (x - fx as f32, y - fy as f32);
         // At least 0, so that an empty texel (0) never shadows: a point further from the sun
         // than every occluder is lit.
         let own = (p.dot(&l.towards_sun) * (1.0 / SHADOW_STEP_M as f32) + l.own_offset).max(0.0);

@@ -26,7 +26,7 @@ pub struct Ground {
 }
 
 /// The heightfield lattice in `f32`, indexed with 32-bit integers (float <-> 64-bit integer
-/// conversions are slow on baseline x86-64).
+/// conversions are slow on baseline x86-64), each cell as its bilinear coefficients.
 #[derive(Clone, Debug, Default)]
 struct FastLattice {
     origin: [f32; 2],
@@ -34,13 +34,42 @@ struct FastLattice {
     /// Largest lattice coordinate a lookup may use (just below the last cell's far edge).
     g_max: [f32; 2],
     nx: usize,
-    heights_m: Vec<f32>,
+    /// Per cell (indexed like its first corner), `h = c0 + c1 tx + (c2 + c3 tx) ty`.
+    cells: Vec<[f32; 4]>,
 }
 
 impl FastLattice {
-    /// `(index of the cell's first corner, tx, ty)` at world `(x, y)`.
+    fn new(origin: [f64; 2], inv_cell: f64, nx: usize, ny: usize, heights_m: &[f64]) -> Self {
+        let mut cells = vec![[0.0f32; 4]; nx * ny];
+        for y in 0..ny.saturating_sub(1) {
+            for x in 0..nx.saturating_sub(1) {
+                let i = y * nx + x;
+                let (a, b, c, d) = (
+                    heights_m[i],
+                    heights_m[i + 1],
+                    heights_m[i + nx],
+                    heights_m[i + nx + 1],
+                );
+                cells[i] = [
+                    a as f32,
+                    (b - a) as f32,
+                    (c - a) as f32,
+                    (a - b - c + d) as f32,
+                ];
+            }
+        }
+        Self {
+            origin: [origin[0] as f32, origin[1] as f32],
+            inv_cell: inv_cell as f32,
+            g_max: [(nx - 1) as f32 - 1e-3, (ny - 1) as f32 - 1e-3],
+            nx,
+            cells,
+        }
+    }
+
+    /// `(the cell's coefficients, tx, ty)` at world `(x, y)`.
     #[inline]
-    fn cell(&self, x: f32, y: f32) -> (usize, f32, f32) {
+    fn cell(&self, x: f32, y: f32) -> (&[f32; 4], f32, f32) {
         let gx = ((x - self.origin[0]) * self.inv_cell)
             .max(0.0)
             .min(self.g_max[0]);
@@ -50,24 +79,16 @@ impl FastLattice {
         // Both in 0..=g_max, so the cell is in the lattice.
         let (ix, iy) = (floor_i32(gx), floor_i32(gy));
         (
-            iy as usize * self.nx + ix as usize,
+            &self.cells[iy as usize * self.nx + ix as usize],
             gx - ix as f32,
             gy - iy as f32,
         )
     }
 
     #[inline]
-    fn corners(&self, i: usize) -> (f32, f32, f32, f32) {
-        let h = &self.heights_m;
-        (h[i], h[i + 1], h[i + self.nx], h[i + self.nx + 1])
-    }
-
-    #[inline]
     fn height_m(&self, x: f32, y: f32) -> f32 {
-        let (i, tx, ty) = self.cell(x, y);
-        let (a, b, c, d) = self.corners(i);
-        let top = a + (b - a) * tx;
-        top + (c + (d - c) * tx - top) * ty
+        let (c, tx, ty) = self.cell(x, y);
+        c[0] + c[1] * tx + (c[2] + c[3] * tx) * ty
     }
 }
 
@@ -113,13 +134,13 @@ impl Ground {
                 heights_m[y * n + x] = amplitude_m * 1.8 * acc / wsum;
             }
         }
-        let fast = FastLattice {
-            origin: [-half_extent_m as f32, -half_extent_m as f32],
-            inv_cell: (1.0 / cell_m) as f32,
-            g_max: [(n - 1) as f32 - 1e-3, (n - 1) as f32 - 1e-3],
-            nx: n,
-            heights_m: heights_m.iter().map(|&h| h as f32).collect(),
-        };
+        let fast = FastLattice::new(
+            [-half_extent_m, -half_extent_m],
+            1.0 / cell_m,
+            n,
+            n,
+            &heights_m,
+        );
         Self {
             amplitude_m,
             inv_cell: 1.0 / cell_m,
@@ -289,10 +310,9 @@ impl Ground {
             return Vector3::z();
         }
         let f = &self.fast;
-        let (i, tx, ty) = f.cell(x, y);
-        let (a, b, c, d) = f.corners(i);
-        let gx = ((b - a) * (1.0 - ty) + (d - c) * ty) * f.inv_cell;
-        let gy = ((c - a) * (1.0 - tx) + (d - b) * tx) * f.inv_cell;
+        let (c, tx, ty) = f.cell(x, y);
+        let gx = (c[1] + c[3] * ty) * f.inv_cell;
+        let gy = (c[2] + c[3] * tx) * f.inv_cell;
         let inv = 1.0 / (gx * gx + gy * gy + 1.0).sqrt();
         Vector3::new(-gx * inv, -gy * inv, inv)
     }
