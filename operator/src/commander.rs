@@ -5,8 +5,16 @@
 //! edge granted, and checks that a reply answers the command it claims to. A retry re-sends the
 //! *same bytes* (same sequence number), so the edge answers it the same way and never executes a
 //! command twice. [`send`] is the thin Zenoh part: one query, a timeout, bounded retries.
+//!
+//! [`CommandSink`] is the command path as the station and the web page use it: "send this
+//! action to that machine, give me the edge's reply". [`ZenohSink`] is the real one (a shared
+//! [`Commander`] and [`send`]); tests of the HTTP API put a fake behind the same trait, so they
+//! need no Zenoh.
 
 use std::collections::BTreeMap;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use loggrip_common::protocol::keys::{Channel, MachineKeys};
@@ -209,6 +217,94 @@ pub async fn send(
         attempts: attempts.max(1),
         timeout,
     })
+}
+
+/// A command the edge answered: its sequence number and the reply.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sent {
+    pub seq: u64,
+    pub reply: CommandReply,
+}
+
+/// What [`CommandSink::send`] returns.
+pub type SendFuture = Pin<Box<dyn Future<Output = Result<Sent, CommandError>> + Send>>;
+
+/// The command path: one action to one machine, and the edge's reply.
+pub trait CommandSink: Send + Sync {
+    /// Sends `action` to `machine` (with this operator's control token, if it holds one) and
+    /// resolves to the edge's reply, or to why none came.
+    fn send(&self, machine: &MachineKeys, action: Action) -> SendFuture;
+
+    /// Whether this operator holds a control token for `machine`.
+    fn holds_control(&self, machine: &MachineKeys) -> bool;
+}
+
+/// The real command path: a [`Commander`] shared with the station (which reads its tokens for
+/// heartbeats) and [`send`] over a Zenoh session.
+#[derive(Clone)]
+pub struct ZenohSink {
+    session: zenoh::Session,
+    commander: Arc<Mutex<Commander>>,
+    timeout: Duration,
+    attempts: u32,
+}
+
+impl ZenohSink {
+    /// Each command waits `timeout` per attempt, `attempts` times with the same bytes.
+    pub fn new(
+        session: zenoh::Session,
+        commander: Arc<Mutex<Commander>>,
+        timeout: Duration,
+        attempts: u32,
+    ) -> Self {
+        Self {
+            session,
+            commander,
+            timeout,
+            attempts,
+        }
+    }
+
+    /// The same path with other timing (e.g. one short try for the release at exit).
+    #[must_use]
+    pub fn with_timing(&self, timeout: Duration, attempts: u32) -> Self {
+        Self {
+            timeout,
+            attempts,
+            ..self.clone()
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Commander> {
+        // The bookkeeping stays consistent even if a holder panicked: every update is one
+        // assignment.
+        self.commander
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+    }
+}
+
+impl CommandSink for ZenohSink {
+    fn send(&self, machine: &MachineKeys, action: Action) -> SendFuture {
+        let prepared = self
+            .lock()
+            .prepare(machine, action, protocol::unix_now_ns());
+        let this = self.clone();
+        Box::pin(async move {
+            let prepared = prepared?;
+            let epoch = this.lock().epoch();
+            let reply = send(&this.session, epoch, &prepared, this.timeout, this.attempts).await?;
+            this.lock().on_reply(&prepared, &reply);
+            Ok(Sent {
+                seq: prepared.seq,
+                reply,
+            })
+        })
+    }
+
+    fn holds_control(&self, machine: &MachineKeys) -> bool {
+        self.lock().token(machine).is_some()
+    }
 }
 
 #[cfg(test)]

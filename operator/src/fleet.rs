@@ -11,13 +11,17 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use loggrip_common::protocol::edge_to_operator::{
-    Detections, EdgeEvent, EdgeStatus, GripCandidates,
+    CameraFrame, Detections, EdgeEvent, EdgeStatus, GripCandidates, LogCloud,
 };
 use loggrip_common::protocol::keys::{self, Channel, MachineKeys};
 use loggrip_common::protocol::{self, Envelope, Header, ProtocolError, SessionEpoch, WireMessage};
 
 /// How many recent events each machine keeps.
 pub const EVENTS_KEPT: usize = 256;
+
+/// How many recent detections each machine keeps, so that a camera frame (sent a few times a
+/// second, later than its detections) can be shown with the masks of its own frame.
+pub const DETECTIONS_KEPT: usize = 32;
 
 /// A machine is reported stale when its last heartbeat is older than this.
 pub const STALE_AFTER: Duration = Duration::from_secs(3);
@@ -33,7 +37,13 @@ pub struct MachineState {
     last_seq: BTreeMap<&'static str, u64>,
     pub status: Option<(EdgeStatus, Instant)>,
     pub detections: Option<(Envelope<Detections>, Instant)>,
+    /// The latest detections, most recent last; at most [`DETECTIONS_KEPT`].
+    pub recent_detections: std::collections::VecDeque<Envelope<Detections>>,
     pub candidates: Option<(Envelope<GripCandidates>, Instant)>,
+    /// The latest downsampled camera frame (absent until the edge publishes one).
+    pub camera: Option<(Envelope<CameraFrame>, Instant)>,
+    /// The latest log point cloud (absent until the edge publishes one).
+    pub cloud: Option<(Envelope<LogCloud>, Instant)>,
     /// Most recent last; at most [`EVENTS_KEPT`].
     pub events: std::collections::VecDeque<(EdgeEvent, Instant)>,
     /// Epoch changes seen (edge restarts).
@@ -41,6 +51,14 @@ pub struct MachineState {
 }
 
 impl MachineState {
+    /// The detections of frame `frame_id`, if still kept.
+    pub fn detections_of(&self, frame_id: u64) -> Option<&Envelope<Detections>> {
+        self.recent_detections
+            .iter()
+            .rev()
+            .find(|d| d.body.frame_id == frame_id)
+    }
+
     /// Whether the heartbeat is older than [`STALE_AFTER`] (or never came).
     pub fn is_stale(&self, now: Instant) -> bool {
         self.status
@@ -56,10 +74,12 @@ pub enum Applied {
     Detections,
     Candidates,
     Event(EdgeEvent),
+    Camera,
+    Cloud,
     Liveliness {
         online: bool,
     },
-    /// A channel the fleet state does not track (camera, cloud, commands).
+    /// A channel the fleet state does not track (commands, heartbeats of operators).
     Ignored,
 }
 
@@ -137,7 +157,12 @@ impl Fleet {
             }
             Channel::Detections => {
                 let env = self.decode::<Detections>(key, &machine, channel, payload)?;
-                self.entry(&machine).detections = Some((env, now));
+                let state = self.entry(&machine);
+                if state.recent_detections.len() == DETECTIONS_KEPT {
+                    state.recent_detections.pop_front();
+                }
+                state.recent_detections.push_back(env.clone());
+                state.detections = Some((env, now));
                 Ok(Applied::Detections)
             }
             Channel::Candidates => {
@@ -154,11 +179,17 @@ impl Fleet {
                 state.events.push_back((env.body.clone(), now));
                 Ok(Applied::Event(env.body))
             }
-            Channel::Command
-            | Channel::Alive
-            | Channel::OperatorHeartbeat
-            | Channel::CameraJpeg
-            | Channel::Cloud => Ok(Applied::Ignored),
+            Channel::CameraJpeg => {
+                let env = self.decode::<CameraFrame>(key, &machine, channel, payload)?;
+                self.entry(&machine).camera = Some((env, now));
+                Ok(Applied::Camera)
+            }
+            Channel::Cloud => {
+                let env = self.decode::<LogCloud>(key, &machine, channel, payload)?;
+                self.entry(&machine).cloud = Some((env, now));
+                Ok(Applied::Cloud)
+            }
+            Channel::Command | Channel::Alive | Channel::OperatorHeartbeat => Ok(Applied::Ignored),
         }
     }
 
@@ -204,6 +235,9 @@ impl Fleet {
             state.epoch = Some(epoch);
             state.last_seq.clear();
             state.candidates = None;
+            state.camera = None;
+            state.cloud = None;
+            state.recent_detections.clear();
         }
         let newest = state.last_seq.get(channel.suffix()).copied().unwrap_or(0);
         if seq <= newest {
