@@ -1,7 +1,8 @@
 //! loggrip-operator: the remote station.
 //!
-//! Subscription -> fleet state -> views (Rerun, web, metrics) and commands out. Today: [`watch`],
-//! which subscribes to a site and prints what every machine sends.
+//! Subscription -> fleet state -> views (Rerun, web, metrics) and commands out: [`watch`]
+//! subscribes to a site and prints what every machine sends; [`station`] (`run`) keeps the fleet
+//! state, takes control of a machine and serves the web teleop page and HTTP API ([`web`]).
 //! The operator never imports the edge: all it knows of it is `loggrip_common::protocol`.
 
 pub mod commander;
@@ -10,6 +11,7 @@ pub mod router;
 pub mod send;
 pub mod station;
 pub mod watch;
+pub mod web;
 
 /// Logs to stderr; `RUST_LOG` overrides the default `info` (zenoh's own chatter at `warn`).
 pub fn init_logging() {

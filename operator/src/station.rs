@@ -2,23 +2,58 @@
 //! one machine, keeps the edge's watchdog fed with heartbeats, and approves grips as its policy
 //! says; at the end it prints a summary.
 //!
-//! Policies: `manual` observes and holds control but approves nothing on its own (the web page
-//! for a person comes with issue 6); `auto-approve` approves each proposed candidate that the
-//! edge judges graspable, one grip at a time.
+//! Policies: `manual` observes and holds control but approves nothing on its own: a person
+//! approves on the web page; `auto-approve` approves each proposed candidate that the edge
+//! judges graspable, one grip at a time.
+//!
+//! The station keeps the state of every machine it hears (not only its own) in one
+//! [`WebState`], which its web page and HTTP API (`--http`, docs/operator.md) read and send
+//! commands through; the page may take control of any machine, and the station keeps the
+//! watchdog of every machine it controls fed.
 //!
 //! Commands run as their own tasks so that heartbeats never wait behind a command's reply.
 
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use loggrip_common::cli::ZenohArgs;
 use loggrip_common::protocol::edge_to_operator::{EdgeEvent, GraspClass, Mode};
 use loggrip_common::protocol::keys::{self, Channel, MachineKeys};
-use loggrip_common::protocol::operator_to_edge::{Action, CommandReply, OperatingMode, Outcome};
+use loggrip_common::protocol::operator_to_edge::{Action, OperatingMode, Outcome};
 use loggrip_common::protocol::{CandidateId, MachineId, OperatorId, SiteId, unix_now_ns};
 
-use crate::commander::{self, CommandError, Commander, Prepared};
-use crate::fleet::{Applied, Fleet};
+use crate::commander::{CommandError, CommandSink as _, Commander, Sent, ZenohSink};
+use crate::fleet::Applied;
+use crate::web::metrics::MachineMetrics;
+use crate::web::{Origin, WebState};
+
+/// The web page's address when `--http` is not given.
+pub const DEFAULT_HTTP: &str = "127.0.0.1:8080";
+
+/// Where the web page and HTTP API listen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HttpAddr {
+    /// `--http off`: no web server.
+    Off,
+    /// `--http ADDR`, e.g. `127.0.0.1:8080` (`127.0.0.1:0`: any free port).
+    At(SocketAddr),
+}
+
+impl std::str::FromStr for HttpAddr {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s.eq_ignore_ascii_case("off") {
+            return Ok(Self::Off);
+        }
+        s.parse().map(Self::At).map_err(|e| {
+            format!("{s:?} is neither `off` nor an address such as 127.0.0.1:8080 ({e})")
+        })
+    }
+}
 
 /// What the station approves by itself.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -58,6 +93,12 @@ pub struct StationArgs {
     /// Heartbeat period (ms); the edge holds when it hears none for its watchdog period.
     #[arg(long, default_value_t = 100, value_name = "MS")]
     pub heartbeat_ms: u64,
+
+    /// Where the web page and HTTP API listen (docs/operator.md), or `off`
+    /// [default: 127.0.0.1:8080; when that port is taken, a free port of 127.0.0.1, logged].
+    /// An address given here that cannot be bound is an error.
+    #[arg(long, value_name = "ADDR|off")]
+    pub http: Option<HttpAddr>,
 
     #[command(flatten)]
     pub zenoh: ZenohArgs,
@@ -118,13 +159,105 @@ enum Stage {
     Driving,
 }
 
+/// Binds the web server's listener as `--http` says; `None` for `off`.
+pub async fn bind_http(http: Option<HttpAddr>) -> anyhow::Result<Option<tokio::net::TcpListener>> {
+    match http {
+        Some(HttpAddr::Off) => Ok(None),
+        Some(HttpAddr::At(addr)) => tokio::net::TcpListener::bind(addr)
+            .await
+            .map(Some)
+            .with_context(|| {
+                format!("cannot listen for HTTP on {addr} (--http ADDR to choose another, --http off for none)")
+            }),
+        None => match tokio::net::TcpListener::bind(DEFAULT_HTTP).await {
+            Ok(listener) => Ok(Some(listener)),
+            Err(e) => {
+                // Several stations on one machine (tests, a fleet desk): only the first gets the
+                // default port; the others say where they are.
+                tracing::warn!("cannot listen for HTTP on {DEFAULT_HTTP} ({e}): using a free port of 127.0.0.1");
+                tokio::net::TcpListener::bind("127.0.0.1:0")
+                    .await
+                    .map(Some)
+                    .context("cannot listen for HTTP on 127.0.0.1:0 (--http off for none)")
+            }
+        },
+    }
+}
+
+/// Serves the web page and API on `listener` until the task is aborted.
+fn serve_http(
+    listener: tokio::net::TcpListener,
+    web: WebState,
+) -> anyhow::Result<tokio::task::JoinHandle<()>> {
+    let addr = listener
+        .local_addr()
+        .context("address of the HTTP listener")?;
+    tracing::info!("web page at http://{addr}/ (API: docs/operator.md)");
+    Ok(tokio::spawn(async move {
+        if let Err(e) = axum::serve(listener, crate::web::app(web)).await {
+            tracing::error!("the web server on {addr} stopped: {e}");
+        }
+    }))
+}
+
+/// Heartbeat publishers, one per machine this station controls, declared on first use.
+struct Heartbeats {
+    publishers: BTreeMap<String, zenoh::pubsub::Publisher<'static>>,
+}
+
+impl Heartbeats {
+    async fn beat(
+        &mut self,
+        session: &zenoh::Session,
+        commander: &Mutex<Commander>,
+        machines: &[MachineKeys],
+    ) -> anyhow::Result<()> {
+        for machine in machines {
+            let bytes = {
+                let mut c = commander.lock().unwrap_or_else(PoisonError::into_inner);
+                if c.token(machine).is_none() {
+                    continue;
+                }
+                c.heartbeat(machine, unix_now_ns())?
+            };
+            let key = machine.key(Channel::OperatorHeartbeat);
+            if !self.publishers.contains_key(&key) {
+                let publisher = loggrip_net::declare_publisher(
+                    session,
+                    key.clone(),
+                    Channel::OperatorHeartbeat,
+                )
+                .await?;
+                self.publishers.insert(key.clone(), publisher);
+            }
+            if let Some(publisher) = self.publishers.get(&key)
+                && let Err(e) = publisher.put(bytes).await
+            {
+                tracing::warn!("heartbeat to {key} not sent: {e}");
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Runs the station until its end condition.
 #[allow(clippy::too_many_lines)] // One select loop over every input reads best in one place.
 pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
+    let http = bind_http(args.http).await?;
     let session = loggrip_net::open_session(&args.zenoh).await?;
     let machine = MachineKeys::new(args.site.clone(), args.machine.clone());
-    let mut commander = Commander::new(args.operator.clone(), loggrip_net::new_epoch());
-    let mut fleet = Fleet::new();
+    let commander = Arc::new(Mutex::new(Commander::new(
+        args.operator.clone(),
+        loggrip_net::new_epoch(),
+    )));
+    let sink = ZenohSink::new(
+        session.clone(),
+        commander.clone(),
+        Duration::from_millis(500),
+        4,
+    );
+    let web = WebState::new(Arc::new(sink.clone()), args.operator.to_string());
+    let server = http.map(|l| serve_http(l, web.clone())).transpose()?;
     let data_key = format!("{}/**", keys::ROOT);
     let data = session
         .declare_subscriber(data_key.clone())
@@ -138,12 +271,9 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))
         .context("subscribing to liveliness")?;
-    let heartbeat_pub = loggrip_net::declare_publisher(
-        &session,
-        machine.key(Channel::OperatorHeartbeat),
-        Channel::OperatorHeartbeat,
-    )
-    .await?;
+    let mut heartbeats = Heartbeats {
+        publishers: BTreeMap::new(),
+    };
     tracing::info!(
         "station {} for {}/{}, policy {:?}",
         args.operator,
@@ -153,23 +283,18 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
     );
 
     let (reply_tx, mut replies) =
-        tokio::sync::mpsc::channel::<(Prepared, Result<CommandReply, CommandError>)>(16);
-    let operator_epoch = commander.epoch();
-    let send = |prepared: Prepared| {
-        let session = session.clone();
+        tokio::sync::mpsc::channel::<(Action, Result<Sent, CommandError>)>(16);
+    let send = |action: Action| {
+        let web = web.clone();
+        let machine = machine.clone();
         let tx = reply_tx.clone();
-        let epoch = operator_epoch;
         tokio::spawn(async move {
-            let result =
-                commander::send(&session, epoch, &prepared, Duration::from_millis(500), 4).await;
-            let _ = tx.send((prepared, result)).await;
+            let result = web.command(&machine, action, Origin::Station).await;
+            let _ = tx.send((action, result)).await;
         });
     };
 
-    let mut summary = Summary {
-        machine: format!("{}/{}", machine.site, machine.machine),
-        ..Summary::default()
-    };
+    let mut samples_refused = 0;
     let mut latencies_ms = Vec::new();
     let mut stage = Stage::Waiting;
     let mut in_flight: Option<CandidateId> = None;
@@ -196,17 +321,13 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
             () = &mut sleep => break,
             () = async { tokio::time::sleep_until(finish_at.unwrap_or_else(tokio::time::Instant::now)).await }, if finish_at.is_some() => break,
             _ = heartbeat.tick() => {
-                if commander.token(&machine).is_some() {
-                    let bytes = commander.heartbeat(&machine, unix_now_ns())?;
-                    if let Err(e) = heartbeat_pub.put(bytes).await {
-                        tracing::warn!("heartbeat not sent: {e}");
-                    }
-                }
+                let machines: Vec<MachineKeys> = web.lock().fleet.machines().map(|(k, _)| k).collect();
+                heartbeats.beat(&session, &commander, &machines).await?;
             }
             token = alive.recv_async() => {
                 let Ok(token) = token else { break };
                 let online = token.kind() == zenoh::sample::SampleKind::Put;
-                let _ = fleet.apply_liveliness(token.key_expr().as_str(), online);
+                let _ = web.liveliness(token.key_expr().as_str(), online);
                 if keys::parse(token.key_expr().as_str()).is_some_and(|(m, _)| m == machine) {
                     if online {
                         seen_online = true;
@@ -217,36 +338,32 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                 }
             }
             reply = replies.recv() => {
-                let Some((prepared, result)) = reply else { break };
+                let Some((action, result)) = reply else { break };
                 match result {
                     Err(e) => {
                         tracing::warn!("{e}");
-                        summary.commands_unanswered += 1;
-                        if matches!(prepared.action, Action::RequestControl | Action::SetMode { .. }) {
+                        if matches!(action, Action::RequestControl | Action::SetMode { .. }) {
                             stage = Stage::Waiting;
                         }
-                        if matches!(prepared.action, Action::Approve { .. }) {
+                        if matches!(action, Action::Approve { .. }) {
                             in_flight = None;
                         }
                     }
-                    Ok(reply) => {
-                        commander.on_reply(&prepared, &reply);
-                        match (&prepared.action, &reply.outcome) {
+                    Ok(sent) => {
+                        match (&action, &sent.reply.outcome) {
                             (Action::RequestControl, Outcome::Accepted { .. }) => {
-                                let p = commander.prepare(&machine, Action::SetMode { mode: OperatingMode::SemiAuto }, unix_now_ns())?;
-                                send(p);
+                                send(Action::SetMode { mode: OperatingMode::SemiAuto });
                             }
                             (Action::SetMode { .. }, Outcome::Accepted { .. }) => {
-                                tracing::info!("in control of {}, semi-auto", summary.machine);
+                                tracing::info!("in control of {}/{}, semi-auto", machine.site, machine.machine);
                                 stage = Stage::Driving;
                             }
                             (action, Outcome::Rejected { reason }) => {
                                 tracing::warn!("{} rejected: {reason}", action.name());
-                                summary.commands_rejected += 1;
                                 if matches!(action, Action::Approve { .. }) {
                                     in_flight = None;
                                 }
-                                if commander.token(&machine).is_none() {
+                                if !web.holds_control(&machine) {
                                     stage = Stage::Waiting;
                                 }
                             }
@@ -259,10 +376,10 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                 let Ok(sample) = sample else { break };
                 let key = sample.key_expr().as_str().to_owned();
                 let now = Instant::now();
-                match fleet.apply(&key, &sample.payload().to_bytes(), now) {
+                match web.ingest(&key, &sample.payload().to_bytes(), now) {
                     Err(e) => {
                         tracing::debug!("refused: {e}");
-                        summary.samples_refused += 1;
+                        samples_refused += 1;
                     }
                     Ok(applied) => {
                         if keys::parse(&key).is_none_or(|(m, _)| m != machine) {
@@ -271,16 +388,13 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                         match applied {
                             Applied::Status if stage == Stage::Waiting => {
                                 stage = Stage::Asking;
-                                let p = commander.prepare(&machine, Action::RequestControl, unix_now_ns())?;
-                                send(p);
+                                send(Action::RequestControl);
                             }
                             Applied::Event(EdgeEvent::GripDone { candidate, logs_lifted }) => {
-                                summary.logs_loaded += u64::from(logs_lifted);
                                 tracing::info!("grip {candidate} done: {logs_lifted} logs");
                                 if in_flight == Some(candidate) { in_flight = None; }
                             }
                             Applied::Event(EdgeEvent::GripFailed { candidate, reason }) => {
-                                summary.grips_failed += 1;
                                 tracing::warn!("grip {candidate} failed: {reason}");
                                 if in_flight == Some(candidate) { in_flight = None; }
                             }
@@ -288,22 +402,27 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                                 tracing::warn!("the machine left semi-auto ({to:?})");
                             }
                             Applied::Candidates => {
-                                let Some(state) = fleet.machine(&machine) else { continue };
-                                let Some((env, _)) = &state.candidates else { continue };
-                                let age_ms = (unix_now_ns() - env.body.capture_time_ns) as f64 / 1e6;
+                                // (age ms, edge session, the proposal if graspable)
+                                let seen = {
+                                    let shared = web.lock();
+                                    shared.fleet.machine(&machine).and_then(|state| state.candidates.as_ref()).map(|(env, _)| {
+                                        let age_ms = (unix_now_ns() - env.body.capture_time_ns) as f64 / 1e6;
+                                        let graspable = env.body.proposed
+                                            .and_then(|id| env.body.candidates.iter().find(|c| c.id == id))
+                                            .filter(|c| c.grasp.verdict == GraspClass::Graspable)
+                                            .map(|c| c.id);
+                                        (age_ms, env.header.epoch, graspable)
+                                    })
+                                };
+                                let Some((age_ms, edge_epoch, graspable)) = seen else { continue };
                                 latencies_ms.push(age_ms);
-                                let edge_epoch = env.header.epoch;
-                                let proposal = env.body.proposed.and_then(|id| env.body.candidates.iter().find(|c| c.id == id));
                                 if args.policy == Policy::AutoApprove
                                     && stage == Stage::Driving
                                     && in_flight.is_none()
-                                    && let Some(c) = proposal
-                                    && c.grasp.verdict == GraspClass::Graspable
+                                    && let Some(candidate) = graspable
                                 {
-                                    in_flight = Some(c.id);
-                                    summary.approvals_sent += 1;
-                                    let p = commander.prepare(&machine, Action::Approve { candidate: c.id, edge_epoch }, unix_now_ns())?;
-                                    send(p);
+                                    in_flight = Some(candidate);
+                                    send(Action::Approve { candidate, edge_epoch });
                                 }
                             }
                             _ => {}
@@ -313,18 +432,36 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
             }
         }
     }
-    summary.candidate_latency_ms = Latency::of(latencies_ms);
-    if commander.token(&machine).is_some() {
-        let p = commander.prepare(&machine, Action::ReleaseControl, unix_now_ns())?;
-        if let Err(e) = commander::send(
-            &session,
-            commander.epoch(),
-            &p,
-            Duration::from_millis(300),
-            1,
-        )
-        .await
-        {
+    let summary = {
+        let shared = web.lock();
+        let metrics = shared.metrics(&machine);
+        Summary {
+            machine: format!("{}/{}", machine.site, machine.machine),
+            logs_loaded: metrics.map_or(0, |m| m.logs_loaded),
+            grips_failed: metrics.map_or(0, |m| m.grips_failed),
+            approvals_sent: metrics.map_or(0, MachineMetrics::approvals_sent),
+            commands_rejected: metrics.map_or(0, MachineMetrics::commands_rejected_total),
+            commands_unanswered: metrics.map_or(0, |m| m.commands_unanswered),
+            candidate_latency_ms: Latency::of(latencies_ms),
+            samples_refused,
+        }
+    };
+    if let Some(server) = server {
+        server.abort();
+    }
+    // Give back control of every machine this station holds (its own, and any the page took).
+    let held: Vec<MachineKeys> = {
+        let c = commander.lock().unwrap_or_else(PoisonError::into_inner);
+        web.lock()
+            .fleet
+            .machines()
+            .map(|(k, _)| k)
+            .filter(|k| c.token(k).is_some())
+            .collect()
+    };
+    let release = sink.with_timing(Duration::from_millis(300), 1);
+    for m in held {
+        if let Err(e) = release.send(&m, Action::ReleaseControl).await {
             tracing::warn!("release of control: {e}");
         }
     }
