@@ -20,9 +20,7 @@ const W: u32 = 1280;
 const H: u32 = 720;
 
 fn jpeg(w: u32, h: u32) -> Vec<u8> {
-    let rgb: Vec<u8> = (0..w * h)
-        .flat_map(|i| [(i % 251) as u8, 90, 40])
-        .collect();
+    let rgb: Vec<u8> = (0..w * h).flat_map(|i| [(i % 251) as u8, 90, 40]).collect();
     let mut out = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 70)
         .encode(&rgb, w, h, image::ExtendedColorType::Rgb8)
@@ -192,7 +190,11 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
     let files = recordings_in(dir.path()).unwrap();
     assert_eq!(files.len(), 2, "{files:?}");
 
-    let Ok(out) = Command::new("rerun").args(["rrd", "verify"]).arg(&files[0]).output() else {
+    let Ok(out) = Command::new("rerun")
+        .args(["rrd", "verify"])
+        .arg(&files[0])
+        .output()
+    else {
         println!("SKIPPED: the rerun CLI is not installed (pip install rerun-sdk==0.36.3)");
         return;
     };
@@ -207,8 +209,8 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
         .arg(&files[0])
         .output()
         .unwrap();
-    let printed = String::from_utf8_lossy(&out.stdout).into_owned()
-        + &String::from_utf8_lossy(&out.stderr);
+    let printed =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
     for entity in [
         "/world/camera/image",
         "/world/camera/image/segmentation",
@@ -226,4 +228,30 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
         );
     }
     println!("rerun rrd verify: ok; entities present");
+
+    // What a reader makes of a recording cut short (an operator killed mid-write): `verify`
+    // refuses it (no footer), `print` still reads every complete chunk before the cut.
+    let bytes = std::fs::read(&files[0]).unwrap();
+    let cut = dir.path().join("cut.rrd");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let verify = Command::new("rerun")
+        .args(["rrd", "verify"])
+        .arg(&cut)
+        .output()
+        .unwrap();
+    assert!(!verify.status.success());
+    let why = String::from_utf8_lossy(&verify.stderr).into_owned()
+        + &String::from_utf8_lossy(&verify.stdout);
+    assert!(why.contains("footer"), "{why}");
+    let out = Command::new("rerun")
+        .args(["rrd", "print"])
+        .arg(&cut)
+        .output()
+        .unwrap();
+    let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        printed.contains("/world/camera/image") && printed.contains("/world/logs"),
+        "{printed}"
+    );
+    println!("a recording cut at 60 %: verify refuses it (no footer), print reads its chunks");
 }
