@@ -229,10 +229,14 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
     }
     println!("rerun rrd verify: ok; entities present");
 
-    // What a reader makes of a recording cut short (an operator killed mid-write): `verify`
-    // refuses it (no footer), `print` still reads every complete chunk before the cut.
-    let bytes = std::fs::read(&files[0]).unwrap();
-    let cut = dir.path().join("cut.rrd");
+    check_a_cut_recording(&files[0], dir.path());
+}
+
+/// What a reader makes of a recording cut short (an operator killed mid-write).
+fn check_a_cut_recording(full: &std::path::Path, dir: &std::path::Path) {
+    // `verify` refuses it (no footer), `print` still reads every complete chunk before the cut.
+    let bytes = std::fs::read(full).unwrap();
+    let cut = dir.join("cut.rrd");
     std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
     let verify = Command::new("rerun")
         .args(["rrd", "verify"])
