@@ -2,7 +2,8 @@
 //!
 //! Run: `cargo bench -p loggrip-edge --bench sim_render` (release profile). Options after `--`:
 //! `--frames N` (default 40 per scenario), `--threads T` (default: all cores, at most 8),
-//! `--scenario NAME` (default: all three), `--hd2k`.
+//! `--scenario NAME` (default: all three), `--hd2k`. Besides the wall-clock times it prints the
+//! process CPU time per timed frame (all threads), which a loaded machine inflates much less.
 
 use std::time::Instant;
 
@@ -58,6 +59,7 @@ fn main() {
         let total = sim.frame_count();
         // Spread the timed frames over the whole drive; one warm-up frame.
         let _ = sim.render_frame(0);
+        let cpu0 = process_cpu_ms();
         let mut times_ms: Vec<f64> = (0..frames)
             .map(|i| {
                 let index = (i as u64 * total) / frames.max(1) as u64;
@@ -68,13 +70,30 @@ fn main() {
                 ms
             })
             .collect();
+        let cpu_ms = process_cpu_ms()
+            .zip(cpu0)
+            .map(|(b, a)| (b - a) / frames as f64);
         times_ms.sort_by(f64::total_cmp);
         let pick = |q: f64| times_ms[((times_ms.len() - 1) as f64 * q).round() as usize];
         println!(
-            "{name:>12}: median {:6.1} ms  p95 {:6.1} ms  min {:6.1} ms per frame  (world setup {setup_ms:.0} ms)",
+            "{name:>12}: median {:6.1} ms  p95 {:6.1} ms  min {:6.1} ms per frame  (world setup {setup_ms:.0} ms){}",
             pick(0.5),
             pick(0.95),
-            pick(0.0)
+            pick(0.0),
+            cpu_ms.map_or_else(String::new, |c| format!("  cpu {c:.1} ms per frame"))
         );
     }
+}
+
+/// CPU time of the whole process (all threads, user + system) in ms, from `/proc/self/stat`
+/// (Linux; 100 ticks per second). On a shared machine the wall-clock figures grow with the
+/// other load; the CPU time per frame mostly does not.
+fn process_cpu_ms() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which may hold spaces) start at state (field 3).
+    let rest = stat.get(stat.rfind(')')? + 2..)?;
+    let mut fields = rest.split_whitespace();
+    let utime: f64 = fields.nth(11)?.parse().ok()?;
+    let stime: f64 = fields.next()?.parse().ok()?;
+    Some((utime + stime) * 10.0)
 }
