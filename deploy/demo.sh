@@ -12,7 +12,8 @@
 # `loggrip-operator run --policy auto-approve` listening on tcp/127.0.0.1:PORT, and starts
 # `loggrip-edge run --until-cleared` connected to it. The edge stops when every log is loaded
 # (or when the drive is over); the station then prints its summary: logs loaded, grips failed,
-# commands rejected, capture-to-station latency of candidates (median / p99).
+# commands rejected, capture-to-station latency of candidates (median / p99). The station also
+# writes a Rerun recording of the run to recordings/ (open it with `rerun recordings/FILE.rrd`).
 # Exit status 0 only if every log was loaded. Multicast scouting is off; nothing leaves loopback.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -33,7 +34,8 @@ logs=$(mktemp -d "${TMPDIR:-/tmp}/loggrip-demo.XXXXXX")
 
 echo "demo: station listens on $endpoint; edge runs $source_spec (logs in $logs)" >&2
 "$bin/loggrip-operator" run --site demo --machine "$machine" --operator demo@station \
-  --policy auto-approve --listen "$endpoint" >"$logs/station.out" 2>"$logs/station.log" &
+  --policy auto-approve --listen "$endpoint" --recordings recordings \
+  >"$logs/station.out" 2>"$logs/station.log" &
 station=$!
 edge=
 cleanup() {
@@ -66,4 +68,5 @@ if [ "$station_status" -ne 0 ]; then
   echo "demo: the station ended with status $station_status (log: $logs/station.log)" >&2
   exit 1
 fi
+grep -h "recording written" "$logs/station.log" | sed -E 's/.*recording written: /demo: rerun recording: /' >&2 || true
 echo "demo: every log of $source_spec loaded" >&2

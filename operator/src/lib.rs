@@ -2,11 +2,13 @@
 //!
 //! Subscription -> fleet state -> views (Rerun, web, metrics) and commands out: [`watch`]
 //! subscribes to a site and prints what every machine sends; [`station`] (`run`) keeps the fleet
-//! state, takes control of a machine and serves the web teleop page and HTTP API ([`web`]).
+//! state, takes control of a machine and serves the web teleop page and HTTP API ([`web`]);
+//! [`record`] writes what they hear as Rerun recordings (`loggrip_record`).
 //! The operator never imports the edge: all it knows of it is `loggrip_common::protocol`.
 
 pub mod commander;
 pub mod fleet;
+pub mod record;
 pub mod router;
 pub mod send;
 pub mod station;

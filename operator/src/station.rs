@@ -101,6 +101,9 @@ pub struct StationArgs {
     pub http: Option<HttpAddr>,
 
     #[command(flatten)]
+    pub record: crate::record::RecordArgs,
+
+    #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
 
@@ -245,6 +248,7 @@ impl Heartbeats {
 pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
     let http = bind_http(args.http).await?;
     let session = loggrip_net::open_session(&args.zenoh).await?;
+    let recorder = crate::record::spawn(&session, &args.record).await?;
     let machine = MachineKeys::new(args.site.clone(), args.machine.clone());
     let commander = Arc::new(Mutex::new(Commander::new(
         args.operator.clone(),
@@ -463,6 +467,11 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
     for m in held {
         if let Err(e) = release.send(&m, Action::ReleaseControl).await {
             tracing::warn!("release of control: {e}");
+        }
+    }
+    if let Some(recorder) = recorder {
+        for file in recorder.finish().await {
+            tracing::info!("recording written: {}", file.display());
         }
     }
     session
