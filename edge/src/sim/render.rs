@@ -352,11 +352,21 @@ pub struct RenderBuffers {
 }
 
 impl RenderBuffers {
+    /// Sizes the buffers for `n` pixels. A buffer a frame took away (see
+    /// `SimSource::render_frame`) comes back as a fresh zeroed allocation (`calloc`, which
+    /// skips the zeroing for fresh pages); every pixel is written by the render anyway.
     fn resize(&mut self, n: usize) {
-        self.rgb.resize(n * 3, 0);
-        self.depth_true_m.resize(n, 0.0);
-        self.mask.resize(n, 0);
-        self.matchability.resize(n, 0);
+        fn fit<T: Clone + Default>(v: &mut Vec<T>, n: usize) {
+            if v.is_empty() {
+                *v = vec![T::default(); n];
+            } else {
+                v.resize(n, T::default());
+            }
+        }
+        fit(&mut self.rgb, n * 3);
+        fit(&mut self.depth_true_m, n);
+        fit(&mut self.mask, n);
+        fit(&mut self.matchability, n);
     }
 }
 

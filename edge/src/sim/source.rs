@@ -254,21 +254,24 @@ impl SimSource {
             self.renderer.threads,
             &mut depth_m,
         );
+        // The frame takes the rendered buffers instead of copies (about 8 MB per 720p frame
+        // that need not be copied); the next render allocates new ones, and `matchability`,
+        // which the frame does not carry, is reused.
         let frame = Frame {
             index,
             stamp_s: self.trajectory.stamps_s[i],
             intrinsics: self.intrinsics,
-            rgb: self.buffers.rgb.clone(),
+            rgb: std::mem::take(&mut self.buffers.rgb),
             depth_m,
             world_from_camera: slam_pose,
             truth: Some(FrameTruth {
-                instance_mask: Some(self.buffers.mask.clone()),
+                instance_mask: Some(std::mem::take(&mut self.buffers.mask)),
                 world_from_camera: Some(true_pose),
             }),
         };
         Some(SimFrame {
             frame,
-            depth_true_m: self.buffers.depth_true_m.clone(),
+            depth_true_m: std::mem::take(&mut self.buffers.depth_true_m),
             world_from_camera_true: true_pose,
         })
     }
