@@ -67,28 +67,29 @@ impl FastLattice {
         }
     }
 
-    /// `(the cell's coefficients, tx, ty)` at world `(x, y)`.
+    /// Lattice coordinates `(gx, gy)` of world `(x, y)`, clamped into the lattice (NaN gives
+    /// 0), and their floors `(ix, iy)`, both in `0..=g_max`.
     #[inline]
-    fn cell(&self, x: f32, y: f32) -> (&[f32; 4], f32, f32) {
+    fn coordinates(&self, x: f32, y: f32) -> (f32, f32, i32, i32) {
         let gx = ((x - self.origin[0]) * self.inv_cell)
             .max(0.0)
             .min(self.g_max[0]);
         let gy = ((y - self.origin[1]) * self.inv_cell)
             .max(0.0)
             .min(self.g_max[1]);
-        // Both in 0..=g_max, so the cell is in the lattice.
-        let (ix, iy) = (floor_i32(gx), floor_i32(gy));
+        (gx, gy, floor_i32(gx), floor_i32(gy))
+    }
+
+    /// `(the cell's coefficients, tx, ty)` at world `(x, y)`.
+    #[inline]
+    fn cell(&self, x: f32, y: f32) -> (&[f32; 4], f32, f32) {
+        // Both floors in 0..=g_max, so the cell is in the lattice.
+        let (gx, gy, ix, iy) = self.coordinates(x, y);
         (
             &self.cells[iy as usize * self.nx + ix as usize],
             gx - ix as f32,
             gy - iy as f32,
         )
-    }
-
-    #[inline]
-    fn height_m(&self, x: f32, y: f32) -> f32 {
-        let (c, tx, ty) = self.cell(x, y);
-        c[0] + c[1] * tx + (c[2] + c[3] * tx) * ty
     }
 }
 
@@ -282,13 +283,38 @@ impl Ground {
                         -oz / dz[j]
                     };
                 }
+                if tf[..n].iter().all(|t| t.is_nan()) {
+                    // Sky only (rays that never come down): nothing to step.
+                    out.fill(f64::NAN);
+                    continue;
+                }
+                let (mut tx, mut ty, mut cell) = ([0.0f32; CHUNK], [0.0f32; CHUNK], [0u32; CHUNK]);
+                let mut coef = [[0.0f32; CHUNK]; 4];
                 for _ in 0..3 {
+                    // Each step in three passes: lattice coordinates (no branches, so the
+                    // compiler runs it 4 pixels at a time), the cell lookups (the only scalar
+                    // part), the bilinear height and the next `t` (4 at a time again). The
+                    // arithmetic is the bilinear `c0 + c1 tx + (c2 + c3 tx) ty` of the cell, as it
+                    // was per pixel, operation for operation (the same bits).
                     for j in 0..n {
-                        if tf[j].is_nan() {
-                            continue;
+                        let (gx, gy, ix, iy) =
+                            f.coordinates(ox + dx[j] * tf[j], oy + dy[j] * tf[j]);
+                        (tx[j], ty[j]) = (gx - ix as f32, gy - iy as f32);
+                        cell[j] = (iy as u32) * (f.nx as u32) + ix as u32;
+                    }
+                    for j in 0..n {
+                        let c = f.cells[cell[j] as usize];
+                        for (k, &ck) in c.iter().enumerate() {
+                            coef[k][j] = ck;
                         }
-                        let h = f.height_m(ox + dx[j] * tf[j], oy + dy[j] * tf[j]);
-                        tf[j] = (h - oz) / dz[j];
+                    }
+                    for j in 0..n {
+                        let h = coef[0][j]
+                            + coef[1][j] * tx[j]
+                            + (coef[2][j] + coef[3][j] * tx[j]) * ty[j];
+                        // A ray that never comes down (NaN) stays NaN.
+                        let next = (h - oz) / dz[j];
+                        tf[j] = if tf[j].is_nan() { tf[j] } else { next };
                     }
                 }
                 for (o, &tf) in out.iter_mut().zip(&tf) {
