@@ -538,6 +538,16 @@ proptest! {
     #[test]
     fn replies_round_trip(s in sender(), body in reply()) { round_trip(s, body)?; }
 
+    /// Every reason's name is one of `RejectReason::NAMES`, which has no duplicates.
+    #[test]
+    fn reject_reason_names_are_listed(r in reject_reason()) {
+        prop_assert!(RejectReason::NAMES.contains(&r.name()));
+        let mut names = RejectReason::NAMES.to_vec();
+        names.sort_unstable();
+        names.dedup();
+        prop_assert_eq!(names.len(), RejectReason::NAMES.len());
+    }
+
     #[test]
     fn camera_frames_round_trip(s in sender(), body in camera_frame()) { round_trip(s, body)?; }
 

@@ -25,28 +25,6 @@ use loggrip_tests::{Proc, bin, endpoint, free_port};
 
 const SITE: &str = "it";
 
-/// The name of a rejection reason. Exhaustive on purpose: a new reason does not compile here
-/// until a test provokes it (or says why it cannot).
-fn reason_name(reason: &RejectReason) -> &'static str {
-    match reason {
-        RejectReason::Malformed { .. } => "Malformed",
-        RejectReason::WrongVersion { .. } => "WrongVersion",
-        RejectReason::WrongMachine { .. } => "WrongMachine",
-        RejectReason::StaleEpoch { .. } => "StaleEpoch",
-        RejectReason::Replayed { .. } => "Replayed",
-        RejectReason::OutOfOrder { .. } => "OutOfOrder",
-        RejectReason::NoControl { .. } => "NoControl",
-        RejectReason::ControlHeld { .. } => "ControlHeld",
-        RejectReason::WrongMode { .. } => "WrongMode",
-        RejectReason::UnknownCandidate { .. } => "UnknownCandidate",
-        RejectReason::Superseded { .. } => "Superseded",
-        RejectReason::Expired { .. } => "Expired",
-        RejectReason::UnknownTrack { .. } => "UnknownTrack",
-        RejectReason::Busy => "Busy",
-        RejectReason::NotAuthorized { .. } => "NotAuthorized",
-    }
-}
-
 fn router() -> (Proc, String) {
     let ep = endpoint(free_port());
     let mut cmd = std::process::Command::new(bin("loggrip-operator"));
@@ -272,7 +250,7 @@ fn rejected(reply: &CommandReply) -> &RejectReason {
 fn check(seen: &mut BTreeSet<&'static str>, reply: &CommandReply, expected: &RejectReason) {
     let reason = rejected(reply);
     assert_eq!(reason, expected, "{reply:?}");
-    seen.insert(reason_name(reason));
+    seen.insert(reason.name());
 }
 
 fn accepted_token(reply: &CommandReply) -> Option<ControlToken> {
@@ -521,23 +499,13 @@ async fn every_rejection_reason_is_given_over_the_wire() {
     );
     seen.insert("Expired");
 
-    let expected: BTreeSet<&str> = [
-        "Malformed",
-        "WrongVersion",
-        "WrongMachine",
-        "NoControl",
-        "ControlHeld",
-        "WrongMode",
-        "StaleEpoch",
-        "UnknownCandidate",
-        "UnknownTrack",
-        "Superseded",
-        "Replayed",
-        "OutOfOrder",
-        "Expired",
-    ]
-    .into_iter()
-    .collect();
+    // Every reason the protocol has, but Busy (the next test: it needs a crane) and
+    // NotAuthorized (issue 9: allow-list and signatures): a new reason fails here until a test
+    // provokes it.
+    let expected: BTreeSet<&str> = RejectReason::NAMES
+        .into_iter()
+        .filter(|n| !["Busy", "NotAuthorized"].contains(n))
+        .collect();
     assert_eq!(seen, expected);
     println!("rejection reasons given over the wire: {seen:?}");
 }

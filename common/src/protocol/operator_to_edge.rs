@@ -159,6 +159,48 @@ pub enum RejectReason {
     },
 }
 
+impl RejectReason {
+    /// Every reason's name, in declaration order ([`Self::name`]).
+    pub const NAMES: [&'static str; 15] = [
+        "Malformed",
+        "WrongVersion",
+        "WrongMachine",
+        "StaleEpoch",
+        "Replayed",
+        "OutOfOrder",
+        "NoControl",
+        "ControlHeld",
+        "WrongMode",
+        "UnknownCandidate",
+        "Superseded",
+        "Expired",
+        "UnknownTrack",
+        "Busy",
+        "NotAuthorized",
+    ];
+
+    /// The variant's name: a stable label for metrics, API errors and test tallies.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Malformed { .. } => "Malformed",
+            Self::WrongVersion { .. } => "WrongVersion",
+            Self::WrongMachine { .. } => "WrongMachine",
+            Self::StaleEpoch { .. } => "StaleEpoch",
+            Self::Replayed { .. } => "Replayed",
+            Self::OutOfOrder { .. } => "OutOfOrder",
+            Self::NoControl { .. } => "NoControl",
+            Self::ControlHeld { .. } => "ControlHeld",
+            Self::WrongMode { .. } => "WrongMode",
+            Self::UnknownCandidate { .. } => "UnknownCandidate",
+            Self::Superseded { .. } => "Superseded",
+            Self::Expired { .. } => "Expired",
+            Self::UnknownTrack { .. } => "UnknownTrack",
+            Self::Busy => "Busy",
+            Self::NotAuthorized { .. } => "NotAuthorized",
+        }
+    }
+}
+
 impl std::fmt::Display for RejectReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {

@@ -223,26 +223,6 @@ pub(super) struct Stats {
     pub steps: usize,
 }
 
-fn reason_name(r: &RejectReason) -> &'static str {
-    match r {
-        RejectReason::Malformed { .. } => "Malformed",
-        RejectReason::WrongVersion { .. } => "WrongVersion",
-        RejectReason::WrongMachine { .. } => "WrongMachine",
-        RejectReason::StaleEpoch { .. } => "StaleEpoch",
-        RejectReason::Replayed { .. } => "Replayed",
-        RejectReason::OutOfOrder { .. } => "OutOfOrder",
-        RejectReason::NoControl { .. } => "NoControl",
-        RejectReason::ControlHeld { .. } => "ControlHeld",
-        RejectReason::WrongMode { .. } => "WrongMode",
-        RejectReason::UnknownCandidate { .. } => "UnknownCandidate",
-        RejectReason::Superseded { .. } => "Superseded",
-        RejectReason::Expired { .. } => "Expired",
-        RejectReason::UnknownTrack { .. } => "UnknownTrack",
-        RejectReason::Busy => "Busy",
-        RejectReason::NotAuthorized { .. } => "NotAuthorized",
-    }
-}
-
 struct Harness {
     auth: Authority,
     now: Instant,
@@ -533,7 +513,7 @@ impl Harness {
         match &r.reply.outcome {
             Outcome::Accepted { .. } => self.stats.accepted += 1,
             Outcome::Rejected { reason } => {
-                *self.stats.reasons.entry(reason_name(reason)).or_default() += 1;
+                *self.stats.reasons.entry(reason.name()).or_default() += 1;
                 prop_assert!(orders.is_empty());
             }
         }

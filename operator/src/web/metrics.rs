@@ -9,7 +9,6 @@ use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
 use loggrip_common::protocol::edge_to_operator::{EdgeEvent, Mode};
-use loggrip_common::protocol::operator_to_edge::RejectReason;
 
 /// Upper bounds (seconds) of the candidate latency histogram's buckets; `+Inf` is implied.
 pub const LATENCY_BUCKETS_S: [f64; 11] = [
@@ -152,7 +151,7 @@ impl MachineMetrics {
             }
             EdgeEvent::GripFailed { .. } => self.grips_failed += 1,
             EdgeEvent::CommandRejected { reason, .. } => {
-                *self.edge_rejections.entry(reason_name(reason)).or_default() += 1;
+                *self.edge_rejections.entry(reason.name()).or_default() += 1;
             }
             EdgeEvent::CommandAccepted { .. } => self.edge_accepted += 1,
             EdgeEvent::LogLoaded { .. }
@@ -167,27 +166,6 @@ impl MachineMetrics {
 
     pub fn commands_rejected_total(&self) -> u64 {
         self.commands_rejected.values().sum()
-    }
-}
-
-/// The reason's variant name, as a label value and in API errors.
-pub fn reason_name(reason: &RejectReason) -> &'static str {
-    match reason {
-        RejectReason::Malformed { .. } => "Malformed",
-        RejectReason::WrongVersion { .. } => "WrongVersion",
-        RejectReason::WrongMachine { .. } => "WrongMachine",
-        RejectReason::StaleEpoch { .. } => "StaleEpoch",
-        RejectReason::Replayed { .. } => "Replayed",
-        RejectReason::OutOfOrder { .. } => "OutOfOrder",
-        RejectReason::NoControl { .. } => "NoControl",
-        RejectReason::ControlHeld { .. } => "ControlHeld",
-        RejectReason::WrongMode { .. } => "WrongMode",
-        RejectReason::UnknownCandidate { .. } => "UnknownCandidate",
-        RejectReason::Superseded { .. } => "Superseded",
-        RejectReason::Expired { .. } => "Expired",
-        RejectReason::UnknownTrack { .. } => "UnknownTrack",
-        RejectReason::Busy => "Busy",
-        RejectReason::NotAuthorized { .. } => "NotAuthorized",
     }
 }
 

@@ -440,7 +440,7 @@ async fn command(
                 status: StatusCode::CONFLICT,
                 kind: "rejected",
                 detail: format!("{id} rejected {}: {reason}", action.name()),
-                reason: Some(metrics::reason_name(reason)),
+                reason: Some(reason.name()),
                 reply: Some(Box::new(sent.reply.clone())),
             }),
         },

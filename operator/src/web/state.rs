@@ -13,7 +13,7 @@ use loggrip_common::protocol::keys::{self, Channel, MachineKeys};
 use loggrip_common::protocol::operator_to_edge::{Action, Outcome};
 use loggrip_common::protocol::unix_now_ns;
 
-use super::metrics::{MachineMetrics, reason_name};
+use super::metrics::MachineMetrics;
 use crate::commander::{CommandError, CommandSink, Sent};
 use crate::fleet::{Applied, Fleet, Refused};
 
@@ -249,7 +249,7 @@ impl WebState {
                             }
                         }
                         Outcome::Rejected { reason } => {
-                            let name = reason_name(reason);
+                            let name = reason.name();
                             *metrics.commands_rejected.entry(name).or_default() += 1;
                             CommandResult::Rejected {
                                 reason: name,
