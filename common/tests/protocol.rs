@@ -364,6 +364,14 @@ fn event() -> impl Strategy<Value = EdgeEvent> {
                 mode,
             }
         }),
+        (
+            prop::option::of(any::<u64>()),
+            prop::collection::vec(any::<u64>(), 0..8)
+        )
+            .prop_map(|(selected, rejected)| EdgeEvent::ChoicesChanged {
+                selected_track: selected.map(TrackId),
+                rejected_tracks: rejected.into_iter().map(TrackId).collect(),
+            }),
     ]
 }
 

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use loggrip_common::protocol::unix_now_ns;
 
-use crate::control::{CraneDirective, CraneOrder, GripResult};
+use crate::control::{Choices, CraneDirective, CraneOrder, GripResult};
 use crate::crane::{Crane, CraneReport};
 use crate::pipeline::{FrameOutput, Pipeline};
 use crate::sim::source::FrameSource;
@@ -55,6 +55,8 @@ pub struct Pacing {
 pub struct FeedHandle {
     pub feed: tokio::sync::mpsc::Receiver<Feed>,
     pub crane: tokio::sync::mpsc::Sender<CraneDirective>,
+    /// The operator's choices, read by the pipeline before each frame.
+    pub choices: tokio::sync::watch::Sender<Choices>,
 }
 
 /// Starts the pipeline thread. It stops at the end of the source, after `max_frames`, or when
@@ -67,6 +69,7 @@ pub fn spawn(
 ) -> std::io::Result<FeedHandle> {
     let (tx, rx) = tokio::sync::mpsc::channel::<Feed>(4);
     let (crane_tx, mut crane_rx) = tokio::sync::mpsc::channel::<CraneDirective>(8);
+    let (choices_tx, mut choices_rx) = tokio::sync::watch::channel(Choices::default());
     std::thread::Builder::new()
         .name("loggrip-pipeline".into())
         .spawn(move || {
@@ -77,11 +80,13 @@ pub fn spawn(
                 pacing,
                 &tx,
                 &mut crane_rx,
+                &mut choices_rx,
             );
         })?;
     Ok(FeedHandle {
         feed: rx,
         crane: crane_tx,
+        choices: choices_tx,
     })
 }
 
@@ -92,6 +97,7 @@ fn run(
     pacing: Pacing,
     tx: &tokio::sync::mpsc::Sender<Feed>,
     crane_rx: &mut tokio::sync::mpsc::Receiver<CraneDirective>,
+    choices_rx: &mut tokio::sync::watch::Receiver<Choices>,
 ) {
     let period = pacing
         .rate_hz
@@ -139,6 +145,9 @@ fn run(
             if tx.blocking_send(report).is_err() || end {
                 return;
             }
+        }
+        if choices_rx.has_changed().unwrap_or(false) {
+            pipeline.set_choices(choices_rx.borrow_and_update().clone());
         }
         let item = match source.next_frame() {
             None => {

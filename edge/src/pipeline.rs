@@ -13,8 +13,11 @@ use loggrip_common::protocol::edge_to_operator::{
 use loggrip_common::protocol::{BoxPx, CandidateId, Pose, RleMask};
 use nalgebra::Vector3;
 
+use crate::control::Choices;
 use crate::frame::{Frame, Instance, SegmentError, Segmenter};
-use crate::grip::{GripEstimate, GripEstimator, SkipCounts, estimate_frame};
+use crate::grip::{
+    GripEstimate, GripEstimator, SelectionConfig, SkipCounts, estimate_frame, select_proposal,
+};
 use crate::track::{SortTracker, TrackFrame, TrackerConfig};
 use crate::view::{ViewProducts, Views};
 
@@ -48,6 +51,9 @@ pub struct PipelineConfig {
     pub grapple: Grapple,
     /// How long a candidate stays approvable after it is sent (edge clock).
     pub candidate_ttl_ms: u32,
+    /// The proposal rule, used again when the operator's choices override the estimator's
+    /// proposal (the same rule the estimator was built with).
+    pub selection: SelectionConfig,
 }
 
 impl Default for PipelineConfig {
@@ -56,6 +62,7 @@ impl Default for PipelineConfig {
             tracker: TrackerConfig::default(),
             grapple: Grapple::default(),
             candidate_ttl_ms: 2000,
+            selection: SelectionConfig::default(),
         }
     }
 }
@@ -69,6 +76,7 @@ pub struct Pipeline {
     config: PipelineConfig,
     last_candidate: u64,
     views: Option<Views>,
+    choices: Choices,
 }
 
 impl Pipeline {
@@ -86,7 +94,14 @@ impl Pipeline {
             config,
             last_candidate: 0,
             views: None,
+            choices: Choices::default(),
         }
+    }
+
+    /// The controlling operator's choices from now on: a candidate on the selected log is
+    /// proposed whenever there is one, and no candidate on a rejected log is proposed.
+    pub fn set_choices(&mut self, choices: Choices) {
+        self.choices = choices;
     }
 
     /// Also builds the view products (camera JPEG, log point cloud) at their rates.
@@ -107,11 +122,17 @@ impl Pipeline {
         let t1 = Instant::now();
         let tracks = self.tracker.update(&instances);
         let t2 = Instant::now();
-        let grips = estimate_frame(
+        let mut grips = estimate_frame(
             self.estimator.as_mut(),
             frame,
             &instances,
             &tracks.per_instance,
+        );
+        grips.proposed = steer(
+            &grips.estimates,
+            grips.proposed,
+            &self.choices,
+            &self.config.selection,
         );
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| b.duration_since(a).as_secs_f64() * 1e3;
@@ -175,6 +196,42 @@ impl Pipeline {
             views,
             view_error,
         })
+    }
+}
+
+/// The proposal after the operator's choices: the selected log's candidate when the frame has
+/// one; otherwise the estimator's proposal unless it is on a rejected log, in which case the
+/// proposal rule runs again without the rejected logs.
+fn steer(
+    estimates: &[GripEstimate],
+    proposed: Option<usize>,
+    choices: &Choices,
+    selection: &SelectionConfig,
+) -> Option<usize> {
+    if let Some(selected) = choices.selected_track
+        && let Some(index) = estimates
+            .iter()
+            .position(|e| e.candidate && e.track_id == Some(selected))
+    {
+        return Some(index);
+    }
+    let rejected = |e: &GripEstimate| {
+        e.track_id
+            .is_some_and(|t| choices.rejected_tracks.contains(&t))
+    };
+    match proposed.and_then(|i| estimates.get(i)) {
+        Some(e) if rejected(e) => {
+            let others: Vec<GripEstimate> = estimates
+                .iter()
+                .map(|e| GripEstimate {
+                    candidate: e.candidate && !rejected(e),
+                    ..e.clone()
+                })
+                .collect();
+            // The skips were counted by the estimator's own pass.
+            select_proposal(&others, selection, &mut SkipCounts::default())
+        }
+        _ => proposed,
     }
 }
 
@@ -264,7 +321,123 @@ mod tests {
     use crate::grip::paper::{PaperConfig, PaperEstimator};
     use crate::segment::oracle::{DetectorErrorModel, OracleSegmenter};
     use crate::sim::source::{SourceOptions, open_source};
-    use loggrip_common::protocol::{MachineId, Sender, SessionEpoch, SiteId, decode};
+    use loggrip_common::protocol::{MachineId, Sender, SessionEpoch, SiteId, TrackId, decode};
+
+    #[test]
+    fn the_operators_choices_steer_the_proposal() {
+        use crate::grip::tests::estimate;
+        let selection = SelectionConfig::default();
+        // Logs 0..=3 at 3, 4, 5 and 5.5 m; log 1 is no candidate; the estimator proposed log 0.
+        let estimates = [
+            estimate(0, 3.0, true),
+            estimate(1, 4.0, false),
+            estimate(2, 5.0, true),
+            estimate(3, 5.5, true),
+        ];
+        let steered = |choices: &Choices| steer(&estimates, Some(0), choices, &selection);
+        assert_eq!(steered(&Choices::default()), Some(0));
+        let choose = |selected: Option<u64>, rejected: &[u64]| Choices {
+            selected_track: selected.map(TrackId),
+            rejected_tracks: rejected.iter().copied().map(TrackId).collect(),
+        };
+        // A selected log with a candidate is proposed, even when it is not the nearest.
+        assert_eq!(steered(&choose(Some(3), &[])), Some(3));
+        // A selected log without a candidate changes nothing.
+        assert_eq!(steered(&choose(Some(1), &[])), Some(0));
+        assert_eq!(steered(&choose(Some(9), &[])), Some(0));
+        // A rejected log is skipped for the next nearest candidate in range.
+        assert_eq!(steered(&choose(None, &[0])), Some(2));
+        assert_eq!(steered(&choose(None, &[0, 2])), Some(3));
+        assert_eq!(steered(&choose(None, &[0, 2, 3])), None);
+        // Rejecting other logs leaves the proposal alone.
+        assert_eq!(steered(&choose(None, &[2])), Some(0));
+        // No proposal stays no proposal unless a log is selected.
+        assert_eq!(
+            steer(&estimates, None, &choose(None, &[0]), &selection),
+            None
+        );
+    }
+
+    #[test]
+    fn a_rejected_log_is_not_proposed_and_a_selected_one_is() {
+        let mut source = open_source(
+            "sim:sparse",
+            &SourceOptions {
+                frames: Some(90),
+                threads: Some(1),
+                ..SourceOptions::default()
+            },
+        )
+        .unwrap();
+        let mut pipeline = Pipeline::new(
+            Box::new(OracleSegmenter::new(DetectorErrorModel::perfect())),
+            Box::new(PaperEstimator::new(PaperConfig::default())),
+            GripMethod::Paper,
+            PipelineConfig::default(),
+        );
+        // Per frame: whether the log has a candidate, and the proposed candidate's log.
+        let mut rejected_phase = Vec::new();
+        let mut selected_phase = Vec::new();
+        let mut track = None;
+        while let Some(frame) = source.next_frame() {
+            let out = pipeline.process(&frame.unwrap(), 0).unwrap();
+            let proposed = out.candidates.proposed.and_then(|id| {
+                let c = out.candidates.candidates.iter().find(|c| c.id == id)?;
+                Some(c.track_ids[0])
+            });
+            let Some(t) = track else {
+                // The first log proposed is rejected from the next frame on.
+                track = proposed;
+                if let Some(t) = track {
+                    pipeline.set_choices(Choices {
+                        selected_track: None,
+                        rejected_tracks: [t].into(),
+                    });
+                }
+                continue;
+            };
+            let has = out
+                .candidates
+                .candidates
+                .iter()
+                .any(|c| c.track_ids.contains(&t));
+            if rejected_phase.len() < 15 {
+                rejected_phase.push((has, proposed));
+                if rejected_phase.len() == 15 {
+                    // Then selected again.
+                    pipeline.set_choices(Choices {
+                        selected_track: Some(t),
+                        rejected_tracks: std::collections::BTreeSet::new(),
+                    });
+                }
+            } else if selected_phase.len() < 15 {
+                selected_phase.push((has, proposed));
+            }
+        }
+        let t = track.expect("the sparse drive proposes a log");
+        assert_eq!(
+            selected_phase.len(),
+            15,
+            "enough frames after the first proposal"
+        );
+        assert!(
+            rejected_phase.iter().any(|(has, _)| *has),
+            "the rejected log keeps its candidates (it is only not proposed)"
+        );
+        for (_, proposed) in &rejected_phase {
+            assert_ne!(*proposed, Some(t), "a rejected log was proposed");
+        }
+        assert!(selected_phase.iter().any(|(has, _)| *has));
+        for (has, proposed) in &selected_phase {
+            if *has {
+                assert_eq!(
+                    *proposed,
+                    Some(t),
+                    "the selected log's candidate is proposed"
+                );
+            }
+        }
+    }
 
     #[test]
     fn simulator_frames_become_valid_protocol_messages() {

@@ -11,13 +11,13 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use loggrip_common::cli::ZenohArgs;
 use loggrip_common::protocol::edge_to_operator::{
-    EdgeStatus, GripMethod, Health, Stage, StageLatency,
+    EdgeEvent, EdgeStatus, GripMethod, Health, Stage, StageLatency,
 };
 use loggrip_common::protocol::keys::{Channel, MachineKeys};
 use loggrip_common::protocol::{MachineId, SiteId, unix_now_ns};
 
 use crate::control::{
-    Authority, AuthorityConfig, CraneDirective, EdgeIdentity, Effects, GripResult,
+    Authority, AuthorityConfig, Choices, CraneDirective, EdgeIdentity, Effects, GripResult,
 };
 use crate::crane::SimCrane;
 use crate::eval::methods;
@@ -140,6 +140,14 @@ impl Producer {
         }
     }
 
+    /// Hands the operator's choices to the proposal (the stand-in proposes on its own).
+    fn choose(&mut self, choices: Choices) {
+        if let Self::Pipeline(handle) = self {
+            // Fails only when the pipeline thread is gone, and then nothing is proposed.
+            let _ = handle.choices.send(choices);
+        }
+    }
+
     /// The next item; `None` when the producer is done.
     async fn next(&mut self, frames: u64, max_frames: Option<u64>) -> Option<Feed> {
         match self {
@@ -222,7 +230,8 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         "paper" => GripMethod::Paper,
         other => anyhow::bail!("unknown method `{other}`: expected `paper`"),
     };
-    let estimator = methods::build_method(&args.method, methods::selection(args.min_score)?)?;
+    let selection = methods::selection(args.min_score)?;
+    let estimator = methods::build_method(&args.method, selection)?;
     for (flag, hz) in [
         ("--camera-hz", args.camera_hz),
         ("--cloud-hz", args.cloud_hz),
@@ -240,8 +249,11 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         cloud_hz: args.cloud_hz,
         ..ViewConfig::default()
     });
-    let pipeline =
-        Pipeline::new(segmenter, estimator, method, PipelineConfig::default()).with_views(views);
+    let config = PipelineConfig {
+        selection,
+        ..PipelineConfig::default()
+    };
+    let pipeline = Pipeline::new(segmenter, estimator, method, config).with_views(views);
     let pacing = Pacing {
         rate_hz: Some(rate_hz),
         max_frames: args.frames,
@@ -270,6 +282,16 @@ async fn carry_out(
 ) -> anyhow::Result<()> {
     for event in effects.events {
         tracing::info!("event: {event:?}");
+        if let EdgeEvent::ChoicesChanged {
+            selected_track,
+            rejected_tracks,
+        } = &event
+        {
+            producer.choose(Choices {
+                selected_track: *selected_track,
+                rejected_tracks: rejected_tracks.iter().copied().collect(),
+            });
+        }
         link.event(event).await?;
     }
     for directive in effects.crane {

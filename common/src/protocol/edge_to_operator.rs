@@ -265,4 +265,73 @@ pub enum EdgeEvent {
         /// The mode after it.
         mode: Mode,
     },
+    /// The controlling operator's choices that steer the edge's proposal changed: the log it
+    /// proposes first when it has a candidate on it (`Select`), and the logs it no longer
+    /// proposes (`Reject` of a candidate rejects its logs). Cleared when control changes hands.
+    ChoicesChanged {
+        selected_track: Option<TrackId>,
+        /// Ascending; at most [`super::validate::MAX_ITEMS`].
+        rejected_tracks: Vec<TrackId>,
+    },
+}
+
+impl EdgeEvent {
+    /// The event as one line of text for people (web page, recordings, logs).
+    pub fn describe(&self) -> String {
+        match self {
+            Self::GripStarted {
+                candidate,
+                track_ids,
+                by,
+            } => {
+                let tracks: Vec<String> = track_ids.iter().map(ToString::to_string).collect();
+                format!(
+                    "grip {candidate} started on log {} (approved by {by})",
+                    tracks.join("+")
+                )
+            }
+            Self::GripDone {
+                candidate,
+                logs_lifted,
+            } => format!("grip {candidate} done: {logs_lifted} log(s) lifted"),
+            Self::GripFailed { candidate, reason } => {
+                format!("grip {candidate} failed: {reason}")
+            }
+            Self::LogLoaded { track_id } => format!("log {track_id} loaded"),
+            Self::CommandRejected {
+                operator,
+                command,
+                reason,
+            } => format!("{command} from {operator} rejected: {reason}"),
+            Self::ModeChanged { from, to, by } => match by {
+                Some(by) => format!("mode {from:?} -> {to:?} by {by}"),
+                None => format!("mode {from:?} -> {to:?}"),
+            },
+            Self::CommandAccepted {
+                operator,
+                command,
+                mode,
+            } => format!("{command} from {operator} accepted (mode {mode:?})"),
+            Self::ChoicesChanged {
+                selected_track,
+                rejected_tracks,
+            } => {
+                let rejected: Vec<String> =
+                    rejected_tracks.iter().map(ToString::to_string).collect();
+                format!(
+                    "choices: log {} selected, {} rejected",
+                    selected_track.map_or("none".to_owned(), |t| t.to_string()),
+                    if rejected.is_empty() {
+                        "none".to_owned()
+                    } else {
+                        rejected.join(", ")
+                    }
+                )
+            }
+            Self::ControlChanged { holder } => match holder {
+                Some(h) => format!("control taken by {h}"),
+                None => "control released".to_owned(),
+            },
+        }
+    }
 }

@@ -316,6 +316,9 @@ impl WireMessage for EdgeEvent {
                 op("operator", operator)?;
                 text("command", command)
             }
+            Self::ChoicesChanged {
+                rejected_tracks, ..
+            } => count("rejected_tracks", rejected_tracks.len()),
             Self::ModeChanged { by: Some(by), .. } => op("by", by),
             Self::ControlChanged { holder: Some(h) } => op("holder", h),
             Self::GripDone { .. }

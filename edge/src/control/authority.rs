@@ -1,5 +1,6 @@
 //! The edge's command authority: the safety state machine and every command check.
 
+use std::collections::BTreeSet;
 use std::time::Instant;
 
 use loggrip_common::protocol::edge_to_operator::{EdgeEvent, GripCandidates, Mode};
@@ -8,8 +9,8 @@ use loggrip_common::protocol::operator_to_edge::{
     RejectReason,
 };
 use loggrip_common::protocol::{
-    CandidateId, Envelope, Header, OperatorId, PROTOCOL_VERSION, ProtocolError, SessionEpoch,
-    TrackId, decode,
+    CandidateId, Envelope, Header, MAX_ITEMS, OperatorId, PROTOCOL_VERSION, ProtocolError,
+    SessionEpoch, TrackId, decode,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -118,7 +119,29 @@ pub struct Authority {
     replay: ReplayGuard,
     candidates: CandidateTable,
     crane: CraneState,
-    selected_track: Option<TrackId>,
+    choices: Choices,
+}
+
+/// The controlling operator's choices that steer the proposal (`Select`, `Reject`).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Choices {
+    /// Proposed first whenever the frame has a candidate on it.
+    pub selected_track: Option<TrackId>,
+    /// Never proposed (an operator can still approve their candidates by id).
+    pub rejected_tracks: BTreeSet<TrackId>,
+}
+
+impl Choices {
+    pub fn is_empty(&self) -> bool {
+        self.selected_track.is_none() && self.rejected_tracks.is_empty()
+    }
+
+    fn event(&self) -> EdgeEvent {
+        EdgeEvent::ChoicesChanged {
+            selected_track: self.selected_track,
+            rejected_tracks: self.rejected_tracks.iter().copied().collect(),
+        }
+    }
 }
 
 type Verdict = Result<Option<ControlToken>, RejectReason>;
@@ -138,7 +161,7 @@ impl Authority {
             replay,
             candidates: CandidateTable::default(),
             crane: CraneState::Idle,
-            selected_track: None,
+            choices: Choices::default(),
         }
     }
 
@@ -179,14 +202,23 @@ impl Authority {
         &self.candidates
     }
 
-    /// The log the controlling operator asked the selection stage to prefer.
-    pub fn selected_track(&self) -> Option<TrackId> {
-        self.selected_track
+    /// The controlling operator's `Select` and `Reject` choices, which the pipeline's proposal
+    /// follows.
+    pub fn choices(&self) -> &Choices {
+        &self.choices
     }
 
-    /// Whether the controlling operator rejected this candidate (advisory for selection).
+    /// Whether the controlling operator rejected this candidate.
     pub fn is_rejected(&self, candidate: CandidateId) -> bool {
         self.candidates.get(candidate).is_some_and(|r| r.rejected)
+    }
+
+    /// Forgets the choices (control changed hands: they were the previous holder's).
+    fn clear_choices(&mut self, effects: &mut Effects) {
+        if !self.choices.is_empty() {
+            self.choices = Choices::default();
+            effects.event(self.choices.event());
+        }
     }
 
     /// When the watchdog fires if no sign of life arrives (only while a grip is active).
@@ -352,6 +384,7 @@ impl Authority {
         {
             self.controller = None;
             effects.event(EdgeEvent::ControlChanged { holder: None });
+            self.clear_choices(&mut effects);
             if self.crane.active().is_some() {
                 self.enter_hold(None, &mut effects);
                 self.stop_crane(StopReason::ControlLapsed, &mut effects);
@@ -501,6 +534,7 @@ impl Authority {
             Action::ReleaseControl => {
                 self.controller = None;
                 effects.event(EdgeEvent::ControlChanged { holder: None });
+                self.clear_choices(effects);
                 if self.crane.active().is_some() {
                     self.enter_hold(by, effects);
                     self.stop_crane(StopReason::ControlReleased, effects);
@@ -529,15 +563,32 @@ impl Authority {
                 if !self.candidates.has_track(track) {
                     return Err(RejectReason::UnknownTrack { track });
                 }
-                self.selected_track = Some(track);
+                self.choices.selected_track = Some(track);
+                self.choices.rejected_tracks.remove(&track);
+                effects.event(self.choices.event());
                 Ok(None)
             }
             Action::Reject { candidate } => {
-                if self.candidates.mark_rejected(candidate) {
-                    Ok(None)
-                } else {
-                    Err(RejectReason::UnknownCandidate { candidate })
+                if !self.candidates.mark_rejected(candidate) {
+                    return Err(RejectReason::UnknownCandidate { candidate });
                 }
+                let tracks = self
+                    .candidates
+                    .get(candidate)
+                    .map(|r| r.tracks.clone())
+                    .unwrap_or_default();
+                for track in tracks {
+                    if self.choices.selected_track == Some(track) {
+                        self.choices.selected_track = None;
+                    }
+                    self.choices.rejected_tracks.insert(track);
+                }
+                // Track ids only grow: the smallest are the logs seen longest ago.
+                while self.choices.rejected_tracks.len() > MAX_ITEMS {
+                    self.choices.rejected_tracks.pop_first();
+                }
+                effects.event(self.choices.event());
+                Ok(None)
             }
             Action::Hold => match self.mode {
                 Mode::Manual | Mode::SemiAuto => {
@@ -613,6 +664,7 @@ impl Authority {
             edge_epoch: self.identity.epoch,
             nonce: self.rng.random::<u64>(),
         };
+        self.clear_choices(effects);
         self.controller = Some(Controller {
             operator: operator.clone(),
             operator_epoch,

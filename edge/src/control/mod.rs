@@ -36,7 +36,8 @@ mod props;
 mod tests;
 
 pub use authority::{
-    Authority, CommandResponse, Controller, Effects, GripError, HeartbeatRefused, HeartbeatResponse,
+    Authority, Choices, CommandResponse, Controller, Effects, GripError, HeartbeatRefused,
+    HeartbeatResponse,
 };
 pub use config::{AuthorityConfig, EdgeIdentity};
 pub use crane::{CraneDirective, CraneOrder, CraneState, GripResult, StopReason};

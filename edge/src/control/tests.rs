@@ -741,8 +741,13 @@ fn unknown_track_for_select() {
         rejected(&rig.act(&mut anna, Action::Select { track: TrackId(8) })),
         RejectReason::UnknownTrack { track: TrackId(8) }
     );
-    accepted(&rig.act(&mut anna, Action::Select { track: TrackId(1) }));
-    assert_eq!(rig.auth.selected_track(), Some(TrackId(1)));
+    let r = rig.act(&mut anna, Action::Select { track: TrackId(1) });
+    accepted(&r);
+    assert_eq!(rig.auth.choices().selected_track, Some(TrackId(1)));
+    assert!(r.effects.events.contains(&EdgeEvent::ChoicesChanged {
+        selected_track: Some(TrackId(1)),
+        rejected_tracks: vec![],
+    }));
 }
 
 #[test]
@@ -759,13 +764,34 @@ fn reject_marks_a_known_candidate() {
             candidate: CandidateId(4)
         }
     );
-    accepted(&rig.act(
+    accepted(&rig.act(&mut anna, Action::Select { track: TrackId(1) }));
+    let r = rig.act(
         &mut anna,
         Action::Reject {
             candidate: CandidateId(1),
         },
-    ));
+    );
+    accepted(&r);
     assert!(rig.auth.is_rejected(CandidateId(1)));
+    // Rejecting the candidate rejects its log, and unselects it.
+    assert_eq!(
+        r.effects.events.last(),
+        Some(&EdgeEvent::ChoicesChanged {
+            selected_track: None,
+            rejected_tracks: vec![TrackId(1)],
+        })
+    );
+    // Selecting the log again takes it off the rejected list.
+    accepted(&rig.act(&mut anna, Action::Select { track: TrackId(1) }));
+    assert!(rig.auth.choices().rejected_tracks.is_empty());
+    // The choices were the holder's: releasing control forgets them, and says so.
+    let r = rig.act(&mut anna, Action::ReleaseControl);
+    accepted(&r);
+    assert!(rig.auth.choices().is_empty());
+    assert!(r.effects.events.contains(&EdgeEvent::ChoicesChanged {
+        selected_track: None,
+        rejected_tracks: vec![],
+    }));
 }
 
 #[test]

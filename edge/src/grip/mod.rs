@@ -334,10 +334,11 @@ pub fn select_proposal(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn estimate(instance: usize, range_m: f64, candidate: bool) -> GripEstimate {
+    /// An estimate of log `instance` (track `instance`) straight ahead at `range_m`.
+    pub(crate) fn estimate(instance: usize, range_m: f64, candidate: bool) -> GripEstimate {
         let p = Point3::new(0.0, 0.0, range_m);
         GripEstimate {
             instance,
