@@ -14,7 +14,9 @@ use loggrip_common::protocol::edge_to_operator::{
     CameraFrame, Detections, EdgeEvent, EdgeStatus, GripCandidates, LogCloud,
 };
 use loggrip_common::protocol::keys::{self, Channel, MachineKeys};
-use loggrip_common::protocol::{self, Envelope, Header, ProtocolError, SessionEpoch, WireMessage};
+use loggrip_common::protocol::{
+    self, Envelope, Header, ProtocolError, SessionEpoch, TrackId, WireMessage,
+};
 
 /// How many recent events each machine keeps.
 pub const EVENTS_KEPT: usize = 256;
@@ -48,6 +50,16 @@ pub struct MachineState {
     pub events: std::collections::VecDeque<(EdgeEvent, Instant)>,
     /// Epoch changes seen (edge restarts).
     pub restarts: u64,
+    /// The controlling operator's choices as the edge last announced them
+    /// (`EdgeEvent::ChoicesChanged`).
+    pub choices: Choices,
+}
+
+/// The log the edge proposes first and the logs it no longer proposes.
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Choices {
+    pub selected_track: Option<TrackId>,
+    pub rejected_tracks: Vec<TrackId>,
 }
 
 impl MachineState {
@@ -177,6 +189,16 @@ impl Fleet {
                     state.events.pop_front();
                 }
                 state.events.push_back((env.body.clone(), now));
+                if let EdgeEvent::ChoicesChanged {
+                    selected_track,
+                    rejected_tracks,
+                } = &env.body
+                {
+                    state.choices = Choices {
+                        selected_track: *selected_track,
+                        rejected_tracks: rejected_tracks.clone(),
+                    };
+                }
                 Ok(Applied::Event(env.body))
             }
             Channel::CameraJpeg => {
@@ -235,6 +257,7 @@ impl Fleet {
             state.epoch = Some(epoch);
             state.last_seq.clear();
             state.candidates = None;
+            state.choices = Choices::default();
             state.camera = None;
             state.cloud = None;
             state.recent_detections.clear();

@@ -35,6 +35,9 @@ use loggrip_common::protocol::keys::{self, Channel, MachineKeys};
 use loggrip_common::protocol::{self, CandidateId, Envelope, SessionEpoch, TrackId, WireMessage};
 use nalgebra::{Point3, Vector3};
 
+/// The Rerun SDK this recorder is built with (the operator hosts its web viewer through it).
+pub use rerun;
+
 /// Where recordings go.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct RecordConfig {
@@ -85,6 +88,7 @@ const GREY: u32 = 0xAA_AA_AA_FF;
 const DARK: u32 = 0x55_55_55_FF;
 const BLUE: u32 = 0x00_74_D9_FF;
 const RED: u32 = 0xFF_41_36_FF;
+const PURPLE: u32 = 0xB1_0D_C9_FF;
 
 /// Where a candidate stands, as far as the recording knows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -105,6 +109,9 @@ struct Session {
     /// The latest detections, kept until the camera frame of the same number arrives.
     detections: Option<Detections>,
     candidate_states: HashMap<CandidateId, CandidateState>,
+    /// The controlling operator's choices as the edge last announced them.
+    selected_track: Option<TrackId>,
+    rejected_tracks: BTreeSet<TrackId>,
     bytes_since: u64,
     bytes_window_start: Instant,
     messages: u64,
@@ -370,6 +377,8 @@ fn start(
         tracks_named: BTreeSet::new(),
         detections: None,
         candidate_states: HashMap::new(),
+        selected_track: None,
+        rejected_tracks: BTreeSet::new(),
         bytes_since: 0,
         bytes_window_start: now,
         messages: 0,
@@ -521,10 +530,15 @@ impl Session {
         let mut labels = Vec::new();
         for cand in &c.candidates {
             let proposed = c.proposed == Some(cand.id);
+            let rejected = cand
+                .track_ids
+                .iter()
+                .any(|t| self.rejected_tracks.contains(t));
             let color = match (self.candidate_states.get(&cand.id), proposed) {
                 (Some(CandidateState::Approved), _) => BLUE,
                 (Some(CandidateState::Done), _) => DARK,
                 (Some(CandidateState::Failed), _) => RED,
+                (None, _) if rejected => PURPLE,
                 (None, true) if cand.grasp.verdict == GraspClass::Graspable => GREEN,
                 (None, true) => ORANGE,
                 (None, false) => GREY,
@@ -539,10 +553,20 @@ impl Session {
             ]);
             vectors.push(a.map(|v| v as f32));
             colors.push(rerun::Color::from_u32(color));
+            let selected = self
+                .selected_track
+                .is_some_and(|t| cand.track_ids.contains(&t));
             labels.push(format!(
-                "{}{} {:?} {:.1} m",
+                "{}{}{} {:?} {:.1} m",
                 cand.id,
                 if proposed { " (proposed)" } else { "" },
+                if rejected {
+                    " (rejected)"
+                } else if selected {
+                    " (selected)"
+                } else {
+                    ""
+                },
                 cand.grasp.verdict,
                 cand.range_m
             ));
@@ -571,65 +595,37 @@ impl Session {
         self.count(bytes);
         self.stream
             .set_timestamp_nanos_since_epoch("capture_time", env.header.sent_at_ns);
-        let (level, line) = match &env.body {
-            EdgeEvent::GripStarted {
-                candidate,
-                track_ids,
-                by,
-            } => {
+        let level = match &env.body {
+            EdgeEvent::GripStarted { candidate, .. } => {
                 self.candidate_states
                     .insert(*candidate, CandidateState::Approved);
-                (
-                    "INFO",
-                    format!("grip {candidate} started on {track_ids:?}, approved by {by}"),
-                )
+                "INFO"
             }
-            EdgeEvent::GripDone {
-                candidate,
-                logs_lifted,
-            } => {
+            EdgeEvent::GripDone { candidate, .. } => {
                 self.candidate_states
                     .insert(*candidate, CandidateState::Done);
-                (
-                    "INFO",
-                    format!("grip {candidate} done: {logs_lifted} log(s) lifted"),
-                )
+                "INFO"
             }
-            EdgeEvent::GripFailed { candidate, reason } => {
+            EdgeEvent::GripFailed { candidate, .. } => {
                 self.candidate_states
                     .insert(*candidate, CandidateState::Failed);
-                ("WARN", format!("grip {candidate} failed: {reason}"))
+                "WARN"
             }
-            EdgeEvent::LogLoaded { track_id } => ("INFO", format!("log {track_id} loaded")),
-            EdgeEvent::CommandRejected {
-                operator,
-                command,
-                reason,
-            } => ("WARN", format!("{operator}: {command} rejected: {reason}")),
-            EdgeEvent::CommandAccepted {
-                operator,
-                command,
-                mode,
-            } => (
-                "INFO",
-                format!("{operator}: {command} accepted (mode {mode:?})"),
-            ),
-            EdgeEvent::ModeChanged { from, to, by } => (
-                "INFO",
-                match by {
-                    Some(op) => format!("mode {from:?} -> {to:?} by {op}"),
-                    None => format!("mode {from:?} -> {to:?} (the edge itself)"),
-                },
-            ),
-            EdgeEvent::ControlChanged { holder } => (
-                "INFO",
-                match holder {
-                    Some(op) => format!("control: {op}"),
-                    None => "control: nobody".to_owned(),
-                },
-            ),
+            EdgeEvent::CommandRejected { .. } => "WARN",
+            EdgeEvent::ChoicesChanged {
+                selected_track,
+                rejected_tracks,
+            } => {
+                self.selected_track = *selected_track;
+                self.rejected_tracks = rejected_tracks.iter().copied().collect();
+                "INFO"
+            }
+            EdgeEvent::LogLoaded { .. }
+            | EdgeEvent::CommandAccepted { .. }
+            | EdgeEvent::ModeChanged { .. }
+            | EdgeEvent::ControlChanged { .. } => "INFO",
         };
-        self.text(level, line);
+        self.text(level, env.body.describe());
     }
 
     fn camera(&mut self, env: &Envelope<CameraFrame>, bytes: usize) {

@@ -156,7 +156,8 @@ impl MachineMetrics {
             EdgeEvent::CommandAccepted { .. } => self.edge_accepted += 1,
             EdgeEvent::LogLoaded { .. }
             | EdgeEvent::ModeChanged { .. }
-            | EdgeEvent::ControlChanged { .. } => {}
+            | EdgeEvent::ControlChanged { .. }
+            | EdgeEvent::ChoicesChanged { .. } => {}
         }
     }
 

@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use super::metrics::MachineMetrics;
 use super::state::{CommandRecord, Shared, WebState, machine_id};
-use crate::fleet::MachineState;
+use crate::fleet::{Choices, MachineState};
 
 /// How many recent events and commands a machine view carries.
 pub const RECENT: usize = 30;
@@ -118,6 +118,8 @@ pub struct MachineView<'a> {
     pub status: Option<&'a EdgeStatus>,
     pub detections: Option<DetectionsView<'a>>,
     pub candidates: Option<CandidatesView<'a>>,
+    /// The controlling operator's `Select` / `Reject` choices, as the edge announced them.
+    pub choices: &'a Choices,
     pub camera: Option<CameraView>,
     /// The detections of the camera frame's own frame (if still kept): the masks that belong
     /// on that picture. `detections` are the latest, usually a few frames newer.
@@ -228,6 +230,7 @@ pub fn machine<'a>(
             proposed: env.body.proposed,
             candidates: &env.body.candidates,
         }),
+        choices: &state.choices,
         camera: state.camera.as_ref().map(|(env, at)| CameraView {
             frame_id: env.body.frame_id,
             capture_time_ns: env.body.capture_time_ns,
@@ -250,7 +253,7 @@ pub fn machine<'a>(
             .skip(skip)
             .map(|(event, at)| EventView {
                 age_s: age_s(now, *at),
-                text: describe_event(event),
+                text: event.describe(),
                 event,
             })
             .collect(),
@@ -266,48 +269,5 @@ fn detections_view(env: &Envelope<Detections>, age_s: f64) -> DetectionsView<'_>
         image_width: env.body.image_width,
         image_height: env.body.image_height,
         logs: &env.body.logs,
-    }
-}
-
-/// An edge event as one line of text.
-pub fn describe_event(event: &EdgeEvent) -> String {
-    match event {
-        EdgeEvent::GripStarted {
-            candidate,
-            track_ids,
-            by,
-        } => {
-            let tracks: Vec<String> = track_ids.iter().map(ToString::to_string).collect();
-            format!(
-                "grip {candidate} started on log {} (approved by {by})",
-                tracks.join("+")
-            )
-        }
-        EdgeEvent::GripDone {
-            candidate,
-            logs_lifted,
-        } => format!("grip {candidate} done: {logs_lifted} log(s) lifted"),
-        EdgeEvent::GripFailed { candidate, reason } => {
-            format!("grip {candidate} failed: {reason}")
-        }
-        EdgeEvent::LogLoaded { track_id } => format!("log {track_id} loaded"),
-        EdgeEvent::CommandRejected {
-            operator,
-            command,
-            reason,
-        } => format!("{command} from {operator} rejected: {reason}"),
-        EdgeEvent::ModeChanged { from, to, by } => match by {
-            Some(by) => format!("mode {from:?} -> {to:?} by {by}"),
-            None => format!("mode {from:?} -> {to:?}"),
-        },
-        EdgeEvent::CommandAccepted {
-            operator,
-            command,
-            mode,
-        } => format!("{command} from {operator} accepted (mode {mode:?})"),
-        EdgeEvent::ControlChanged { holder } => match holder {
-            Some(h) => format!("control taken by {h}"),
-            None => "control released".to_owned(),
-        },
     }
 }

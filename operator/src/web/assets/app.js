@@ -177,15 +177,20 @@ function renderCandidates(m) {
     $("cand-note").textContent = "(none received)";
     return;
   }
-  $("cand-note").textContent = `frame ${c.frame_id}, ${age(c.age_s)}`;
+  const choices = m.choices || { selected_track: null, rejected_tracks: [] };
+  const chosen = [];
+  if (choices.selected_track !== null) chosen.push(`selected T${choices.selected_track}`);
+  if (choices.rejected_tracks.length) chosen.push(`rejected ${choices.rejected_tracks.map((t) => `T${t}`).join(" ")}`);
+  $("cand-note").textContent = `frame ${c.frame_id}, ${age(c.age_s)}${chosen.length ? `; ${chosen.join(", ")}` : ""}`;
   const list = [...c.candidates].sort((a, b) => (b.id === c.proposed) - (a.id === c.proposed));
   for (const k of list) {
     const proposed = k.id === c.proposed;
+    const rejected = k.track_ids.some((t) => choices.rejected_tracks.includes(t));
     const held = CONDITIONS.map(([f, l]) => (k.grasp.conditions[f] ? l : "·")).join("");
     const p = k.grasp.probability;
-    body.append(el("tr", { class: proposed ? "proposed" : "" },
-      el("td", {}, `C${k.id}${proposed ? " ★" : ""}`),
-      el("td", {}, k.track_ids.map((t) => `T${t}`).join("+")),
+    body.append(el("tr", { class: proposed ? "proposed" : rejected ? "rejected" : "" },
+      el("td", {}, `C${k.id}${proposed ? " ★" : ""}${rejected ? " (rejected)" : ""}`),
+      el("td", {}, k.track_ids.map((t) => `T${t}${t === choices.selected_track ? " (selected)" : ""}`).join("+")),
       el("td", { class: `verdict-${k.grasp.verdict}` }, k.grasp.verdict),
       el("td", {}, p === null || p === undefined ? "-" : p.toFixed(2)),
       el("td", {}, `${k.range_m.toFixed(2)} m`),
