@@ -503,17 +503,23 @@ impl Session {
             while self.tracks_named.len() > TRACKS_NAMED {
                 self.tracks_named.pop_first();
             }
-            let classes: Vec<rerun::datatypes::ClassDescription> = self
-                .tracks_named
-                .iter()
-                .map(|&t| {
+            // Class 0 (no log) is drawn fully transparent; an undescribed class would get an
+            // automatic colour and tint the whole picture.
+            let background: rerun::datatypes::ClassDescription = (
+                0u16,
+                "background",
+                rerun::datatypes::Rgba32::from_unmultiplied_rgba(0, 0, 0, 0),
+            )
+                .into();
+            let classes: Vec<rerun::datatypes::ClassDescription> = std::iter::once(background)
+                .chain(self.tracks_named.iter().map(|&t| {
                     (
                         class_id(TrackId(t)),
                         format!("T{t}").as_str(),
                         rerun::datatypes::Rgba32::from(track_color(t)),
                     )
                         .into()
-                })
+                }))
                 .collect();
             self.log("world", &rerun::AnnotationContext::new(classes));
         }
