@@ -168,6 +168,17 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
         },
         t0 + Duration::from_secs(2),
     );
+    // The operator rejects the log: its candidates are drawn as rejected from then on.
+    feed.put(
+        &mut rec,
+        Channel::Events,
+        EdgeEvent::ChoicesChanged {
+            selected_track: None,
+            rejected_tracks: vec![TrackId(3)],
+        },
+        t0 + Duration::from_secs(2),
+    );
+    frame(&mut rec, &mut feed, 10, t0 + Duration::from_millis(2100));
     // Garbage is refused with the key named, and records nothing.
     let err = rec
         .sample(&keys.key(Channel::Detections), b"\x01\x02garbage", t0)
@@ -227,6 +238,18 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
             &printed[..printed.len().min(4000)]
         );
     }
+    // The labels themselves: the data, printed at the most verbose level.
+    let out = Command::new("rerun")
+        .args(["rrd", "print", "-vvv"])
+        .arg(&files[0])
+        .output()
+        .unwrap();
+    let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        printed.contains("(rejected)"),
+        "no candidate labelled rejected:\n{}",
+        &printed[..printed.len().min(4000)]
+    );
     println!("rerun rrd verify: ok; entities present");
 
     check_a_cut_recording(&files[0], dir.path());
