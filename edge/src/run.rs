@@ -42,11 +42,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub seed: Option<u64>,
 
-    /// Segmenter: `oracle` (the source's truth masks through the detector error model) or
-    /// `perfect` (truth masks as they are). Needs a source with truth masks (the simulator, or
-    /// a recording with mask.txt).
-    #[arg(long, default_value = "oracle", value_name = "NAME")]
-    pub segmenter: String,
+    #[command(flatten)]
+    pub segmenter: methods::SegmenterArgs,
 
     /// Grip method: `paper` (the published method).
     #[arg(long, default_value = "paper", value_name = "NAME")]

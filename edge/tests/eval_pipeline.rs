@@ -19,7 +19,7 @@ fn args(source: &str, frames: u64) -> EvalArgs {
         source: source.to_owned(),
         frames: Some(frames),
         method: "all".to_owned(),
-        segmenter: "oracle".to_owned(),
+        segmenter: methods::SegmenterArgs::default(),
         min_score: 0.0,
         seed: None,
         threads: Some(2),

@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::methods::{build_method, build_segmenter, parse_methods, selection};
+use super::methods::{SegmenterArgs, build_method, build_segmenter, parse_methods, selection};
 use super::pipeline::{EvalConfig, EvalHooks, evaluate};
 use super::report::EvalReport;
 use crate::sim::{SourceOptions, open_source};
@@ -34,10 +34,8 @@ pub struct EvalArgs {
     /// segmentation, one run).
     #[arg(long, default_value = "paper")]
     pub method: String,
-    /// Segmenter: `oracle` (truth mask + detector error model) or `perfect` (truth mask as is:
-    /// an upper bound, not comparable with the paper).
-    #[arg(long, default_value = "oracle")]
-    pub segmenter: String,
+    #[command(flatten)]
+    pub segmenter: SegmenterArgs,
     /// Lowest detection score a candidate needs to be proposed. The paper's method uses every
     /// detection (0); `run` proposes from 0.4 up by default (the paper's suggested threshold).
     #[arg(long, default_value_t = 0.0, value_name = "SCORE")]
@@ -131,6 +129,6 @@ pub fn evaluate_args(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     )?;
     progress.finish_and_clear();
     // The oracle reports its own name for both error models; say which one ran.
-    args.segmenter.clone_into(&mut report.segmenter);
+    args.segmenter.segmenter.clone_into(&mut report.segmenter);
     Ok(report)
 }

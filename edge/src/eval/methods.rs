@@ -2,18 +2,68 @@
 //! estimator) is one more entry in [`METHODS`] and one arm in [`build_method`]; `--method all`
 //! then runs it beside the others on the same frames and segmentation.
 
+use std::path::PathBuf;
+
 use super::pipeline::EvalError;
 use crate::frame::Segmenter;
 use crate::grip::paper::{PaperConfig, PaperEstimator};
 use crate::grip::{GripEstimator, SelectionConfig};
+use crate::segment::onnx::{Backend, DecodeConfig, OnnxSegmenter};
 use crate::segment::{DetectorErrorModel, OracleSegmenter};
 
 /// Every grip method, in report order.
 pub const METHODS: &[&str] = &["paper"];
 
 /// Every segmenter: `oracle` = truth mask + the default detector error model; `perfect` = the
-/// truth mask untouched (an upper bound, not comparable with the paper).
-pub const SEGMENTERS: &[&str] = &["oracle", "perfect"];
+/// truth mask untouched (an upper bound, not comparable with the paper); `onnx` = a trained
+/// model ([`SegmenterArgs::model`]).
+pub const SEGMENTERS: &[&str] = &["oracle", "perfect", "onnx"];
+
+/// How frames are segmented (`run` and `eval`).
+#[derive(Clone, Debug, clap::Args)]
+pub struct SegmenterArgs {
+    /// Segmenter: `oracle` (the source's truth masks through the detector error model),
+    /// `perfect` (truth masks as they are: an upper bound) or `onnx` (a trained model in the
+    /// YOLO-seg layout, --model; models/README.md). `oracle` and `perfect` need a source with
+    /// truth masks (the simulator, or a recording with mask.txt).
+    #[arg(long, default_value = "oracle", value_name = "NAME")]
+    pub segmenter: String,
+
+    /// The ONNX model of `--segmenter onnx`.
+    #[arg(long, default_value = "models/logseg-v1.onnx", value_name = "FILE")]
+    pub model: PathBuf,
+
+    /// Runtime of the ONNX model: `tract` (built in, pure Rust) or `onnxruntime` (ONNX
+    /// Runtime's shared library: --ort-library, else `ORT_DYLIB_PATH`, else `libonnxruntime.so`).
+    #[arg(long, default_value = "tract", value_name = "NAME")]
+    pub onnx_backend: String,
+
+    /// ONNX Runtime's library for `--onnx-backend onnxruntime` (e.g. the onnxruntime wheel's
+    /// onnxruntime/capi/libonnxruntime.so.*).
+    #[arg(long, value_name = "FILE")]
+    pub ort_library: Option<PathBuf>,
+
+    /// Lowest score a detection of the ONNX model keeps (0.4: the paper's finding).
+    #[arg(long, default_value_t = 0.4, value_name = "SCORE")]
+    pub detect_score: f32,
+
+    /// Inference threads of the ONNX model (0 = the backend's default).
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub onnx_threads: usize,
+}
+
+impl Default for SegmenterArgs {
+    fn default() -> Self {
+        Self {
+            segmenter: "oracle".into(),
+            model: PathBuf::from("models/logseg-v1.onnx"),
+            onnx_backend: "tract".into(),
+            ort_library: None,
+            detect_score: 0.4,
+            onnx_threads: 0,
+        }
+    }
+}
 
 /// A fresh estimator for method `name`, proposing by `selection`.
 pub fn build_method(
@@ -72,10 +122,40 @@ pub fn parse_methods(spec: &str) -> Result<Vec<&'static str>, EvalError> {
 }
 
 /// A segmenter by name; `seed` seeds the detector error model.
-pub fn build_segmenter(name: &str, seed: u64) -> Result<Box<dyn Segmenter + Send>, EvalError> {
+pub fn build_segmenter(
+    args: &SegmenterArgs,
+    seed: u64,
+) -> Result<Box<dyn Segmenter + Send>, EvalError> {
+    let name = args.segmenter.as_str();
     let model = match name {
         "oracle" => DetectorErrorModel::default(),
         "perfect" => DetectorErrorModel::perfect(),
+        "onnx" => {
+            if !(0.0..=1.0).contains(&args.detect_score) {
+                return Err(EvalError::BadMinScore {
+                    min_score: args.detect_score,
+                });
+            }
+            let backend = match Backend::parse(&args.onnx_backend)? {
+                Backend::OnnxRuntime { .. } => Backend::OnnxRuntime {
+                    library: args.ort_library.clone(),
+                },
+                Backend::Tract => Backend::Tract,
+            };
+            let config = DecodeConfig {
+                score_threshold: args.detect_score,
+                ..DecodeConfig::default()
+            };
+            let segmenter = OnnxSegmenter::load(&args.model, &backend, config, args.onnx_threads)?;
+            tracing::info!(
+                "segmenter: {} on {} ({}x{} input)",
+                args.model.display(),
+                segmenter.backend(),
+                segmenter.layout().input_w,
+                segmenter.layout().input_h
+            );
+            return Ok(Box::new(segmenter));
+        }
         _ => {
             return Err(EvalError::UnknownSegmenter {
                 name: name.to_owned(),
@@ -111,11 +191,24 @@ mod tests {
                 *name
             );
         }
-        assert!(build_segmenter("oracle", 1).is_ok());
+        let named = |name: &str| SegmenterArgs {
+            segmenter: name.into(),
+            ..SegmenterArgs::default()
+        };
+        assert!(build_segmenter(&named("oracle"), 1).is_ok());
         assert!((selection(0.4).expect("0.4").min_score - 0.4).abs() < f32::EPSILON);
         for bad in [-0.1, 1.5, f32::NAN] {
             assert!(matches!(selection(bad), Err(EvalError::BadMinScore { .. })));
         }
-        assert!(build_segmenter("onnx", 1).is_err());
+        assert!(matches!(
+            build_segmenter(&named("magic"), 1),
+            Err(EvalError::UnknownSegmenter { .. })
+        ));
+        let missing = SegmenterArgs {
+            model: PathBuf::from("/nonexistent/model.onnx"),
+            ..named("onnx")
+        };
+        let e = build_segmenter(&missing, 1).err().expect("no such model");
+        assert!(e.to_string().contains("/nonexistent/model.onnx"), "{e}");
     }
 }

@@ -53,6 +53,8 @@ pub enum EvalError {
     },
     #[error("writing the estimates: {0}")]
     WriteEstimates(#[source] std::io::Error),
+    #[error(transparent)]
+    Onnx(#[from] crate::segment::onnx::OnnxError),
 }
 
 /// Settings of the evaluation that are not the source, segmenter or methods.

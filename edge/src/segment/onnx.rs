@@ -450,6 +450,17 @@ pub struct ModelLayout {
     pub classes: usize,
 }
 
+/// Where the time of one [`OnnxSegmenter::infer_timed`] went (ms).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct InferTimes {
+    /// Resampling the frame into the input tensor.
+    pub letterbox_ms: f64,
+    /// The model itself (the backend's run).
+    pub model_ms: f64,
+    /// Boxes, NMS and masks.
+    pub decode_ms: f64,
+}
+
 /// A segmenter running an ONNX model.
 pub struct OnnxSegmenter {
     session: ort::session::Session,
@@ -513,6 +524,17 @@ impl OnnxSegmenter {
         width: usize,
         height: usize,
     ) -> Result<Vec<Instance>, String> {
+        self.infer_timed(rgb, width, height).map(|(found, _)| found)
+    }
+
+    /// [`Self::infer`], with the time of each step.
+    pub fn infer_timed(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<(Vec<Instance>, InferTimes), String> {
+        let t0 = std::time::Instant::now();
         let ModelLayout {
             input_w,
             input_h,
@@ -522,6 +544,7 @@ impl OnnxSegmenter {
         let input = letterbox(rgb, width, height, &lb);
         let tensor = ort::value::Tensor::from_array(([1usize, 3, input_h, input_w], input))
             .map_err(|e| e.to_string())?;
+        let t1 = std::time::Instant::now();
         let outputs = self
             .session
             .run(ort::inputs![tensor])
@@ -551,6 +574,7 @@ impl OnnxSegmenter {
                 &shape1[..]
             ));
         }
+        let t2 = std::time::Instant::now();
         let n = shape0[2] as usize;
         let (mh, mw) = (shape1[2] as usize, shape1[3] as usize);
         let detections = decode_boxes(out0, classes, n, &self.config);
@@ -560,10 +584,18 @@ impl OnnxSegmenter {
             width: mw,
         };
         let threshold = self.config.mask_threshold;
-        Ok(detections
+        let found = detections
             .iter()
             .filter_map(|d| instance_mask(d, protos, &lb, width, height, threshold))
-            .collect())
+            .collect();
+        let ms =
+            |a: std::time::Instant, b: std::time::Instant| b.duration_since(a).as_secs_f64() * 1e3;
+        let times = InferTimes {
+            letterbox_ms: ms(t0, t1),
+            model_ms: ms(t1, t2),
+            decode_ms: ms(t2, std::time::Instant::now()),
+        };
+        Ok((found, times))
     }
 }
 
