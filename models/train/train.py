@@ -1,0 +1,444 @@
+"""Trains logseg, a small YOLO-seg-style instance segmentation network for logs, from scratch on
+simulator renders (models/train/data.py), exports it to ONNX in the layout of models/README.md,
+and reports COCO-style mask metrics.
+
+    python3 models/train/train.py --data /tmp/logseg-data --out models/logseg-v1.onnx \
+        [--minutes 40] [--seed 1]
+
+The network (about 0.6 M parameters, input 320x192): a strided convolutional backbone to 1/32,
+a top-down neck back to 1/8, per cell of the 1/8 grid (40x24 = 960 candidates) a box (distances
+to its four sides), a log score and 32 mask coefficients; 32 mask prototypes at 1/4 (80x48)
+from the 1/8 features and the 1/4 backbone stage. Training: a cell is positive for the log that
+covers most of it (at least a quarter, and every log gets its best cell); focal loss on the
+scores, L1 + GIoU on the boxes, per-positive mask BCE inside the true box. Augmentation: flips,
+random zoom and crop (logs cut by the border), brightness, contrast, colour balance, blur,
+sensor noise. Deterministic for a seed on one thread count, up to the CPU's float order.
+"""
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+IN_W, IN_H = 320, 192
+STRIDE = 8
+GW, GH = IN_W // STRIDE, IN_H // STRIDE
+PW, PH = IN_W // 4, IN_H // 4
+COEF = 32
+PAD = 114.0 / 255.0
+
+
+def cbs(cin, cout, k=3, s=1):
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, s, k // 2, bias=False), nn.BatchNorm2d(cout), nn.SiLU()
+    )
+
+
+class LogSeg(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.stem = cbs(3, 16, 3, 2)  # 1/2
+        self.s2 = nn.Sequential(cbs(16, 32, 3, 2), cbs(32, 32))  # 1/4
+        self.s3 = nn.Sequential(cbs(32, 64, 3, 2), cbs(64, 64))  # 1/8
+        self.s4 = nn.Sequential(cbs(64, 96, 3, 2), cbs(96, 96))  # 1/16
+        self.s5 = nn.Sequential(cbs(96, 128, 3, 2), cbs(128, 128))  # 1/32
+        self.n4 = nn.Sequential(cbs(224, 96, 1), cbs(96, 96))
+        self.n3 = nn.Sequential(cbs(160, 64, 1), cbs(64, 64))
+        self.box = nn.Sequential(cbs(64, 64), nn.Conv2d(64, 4, 1))
+        self.cls = nn.Sequential(cbs(64, 64), nn.Conv2d(64, 1, 1))
+        self.coef = nn.Conv2d(64, COEF, 1)
+        self.proto = nn.Sequential(cbs(96, 48, 1), cbs(48, 48), nn.Conv2d(48, COEF, 1))
+        nn.init.constant_(self.cls[1].bias, -4.0)
+
+    def features(self, x):
+        x2 = self.s2(self.stem(x))
+        x3 = self.s3(x2)
+        x4 = self.s4(x3)
+        x5 = self.s5(x4)
+        up = lambda t: F.interpolate(t, scale_factor=2.0, mode="nearest")  # noqa: E731
+        p4 = self.n4(torch.cat([up(x5), x4], 1))
+        p3 = self.n3(torch.cat([up(p4), x3], 1))
+        protos = self.proto(torch.cat([up(p3), x2], 1))
+        return self.box(p3), self.cls(p3), self.coef(p3), protos
+
+    def forward(self, x):
+        return self.features(x)
+
+
+def ltrb(box_raw):
+    return F.softplus(box_raw) * (4.0 * STRIDE)
+
+
+def grid():
+    gy, gx = torch.meshgrid(torch.arange(GH), torch.arange(GW), indexing="ij")
+    return (gx.float() + 0.5) * STRIDE, (gy.float() + 0.5) * STRIDE
+
+
+class Exported(nn.Module):
+    """The YOLO-seg layout: output0 [1, 4 + 1 + 32, N] (cx, cy, w, h, score, coefficients),
+    output1 [1, 32, H/4, W/4]."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+        cx, cy = grid()
+        self.register_buffer("cx", cx.reshape(1, 1, -1))
+        self.register_buffer("cy", cy.reshape(1, 1, -1))
+
+    def forward(self, images):
+        box_raw, cls, coef, protos = self.net(images)
+        d = ltrb(box_raw).flatten(2)
+        l, t, r, b = d[:, 0:1], d[:, 1:2], d[:, 2:3], d[:, 3:4]
+        cx = self.cx + (r - l) / 2
+        cy = self.cy + (b - t) / 2
+        out0 = torch.cat([cx, cy, l + r, t + b, torch.sigmoid(cls.flatten(2)), coef.flatten(2)], 1)
+        return out0, protos
+
+
+# ---- data -----------------------------------------------------------------------------------
+
+
+def letterbox_batch(rgb, mask):
+    """uint8 [B, 360, 640, 3] / uint16 [B, 360, 640] -> float [B, 3, 192, 320] / long ids."""
+    x = torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255.0
+    m = torch.from_numpy(mask.astype(np.int64)).unsqueeze(1).float()
+    x = F.interpolate(x, size=(180, 320), mode="bilinear", align_corners=False, antialias=True)
+    m = F.interpolate(m, size=(180, 320), mode="nearest")
+    x = F.pad(x, (0, 0, 6, 6), value=PAD)
+    m = F.pad(m, (0, 0, 6, 6), value=0)
+    return x, m[:, 0].long()
+
+
+def augment(x, m, gen):
+    """Flips, zoom-crop, photometric jitter, blur, noise; x [B,3,H,W] in 0..1, m [B,H,W]."""
+    b = x.shape[0]
+    out_x, out_m = [], []
+    for i in range(b):
+        xi, mi = x[i : i + 1], m[i : i + 1, None].float()
+        if torch.rand(1, generator=gen) < 0.5:
+            xi, mi = xi.flip(3), mi.flip(3)
+        if torch.rand(1, generator=gen) < 0.5:
+            # Zoom into a random window of the image rows 6..186 (the picture, not the padding).
+            s = float(torch.empty(1).uniform_(0.55, 1.0, generator=gen))
+            w, h = int(IN_W * s), int(180 * s)
+            x0 = int(torch.randint(0, IN_W - w + 1, (1,), generator=gen))
+            y0 = 6 + int(torch.randint(0, 180 - h + 1, (1,), generator=gen))
+            xi = F.interpolate(xi[:, :, y0 : y0 + h, x0 : x0 + w], size=(180, IN_W), mode="bilinear", align_corners=False)
+            mi = F.interpolate(mi[:, :, y0 : y0 + h, x0 : x0 + w], size=(180, IN_W), mode="nearest")
+            xi = F.pad(xi, (0, 0, 6, 6), value=PAD)
+            mi = F.pad(mi, (0, 0, 6, 6), value=0)
+        out_x.append(xi)
+        out_m.append(mi)
+    x = torch.cat(out_x)
+    m = torch.cat(out_m)[:, 0].long()
+    valid = torch.zeros_like(x[:, :1])
+    valid[:, :, 6:186] = 1
+    r = lambda lo, hi, *shape: torch.empty(*shape).uniform_(lo, hi, generator=gen)  # noqa: E731
+    gain = r(0.55, 1.5, b, 1, 1, 1)
+    balance = r(0.85, 1.15, b, 3, 1, 1)
+    contrast = r(0.7, 1.3, b, 1, 1, 1)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = ((x - mean) * contrast + mean) * gain * balance
+    if torch.rand(1, generator=gen) < 0.3:
+        x = F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), 3, 1)
+    x = x + torch.randn(x.shape, generator=gen) * r(0.0, 0.04, b, 1, 1, 1)
+    x = x.clamp(0, 1) * valid + PAD * (1 - valid)
+    return x, m
+
+
+def targets(m):
+    """Per 1/8 cell: the log id it is positive for (0 = none) and per id its box."""
+    b = m.shape[0]
+    assign = torch.zeros(b, GH, GW, dtype=torch.long)
+    boxes = []
+    for i in range(b):
+        ids = torch.unique(m[i])
+        ids = ids[ids > 0]
+        bx = {}
+        if len(ids) == 0:
+            boxes.append(bx)
+            continue
+        onehot = (m[i][None] == ids[:, None, None]).float()
+        cover = F.avg_pool2d(onehot[:, None], STRIDE)[:, 0]  # [K, GH, GW]
+        best, arg = cover.max(0)
+        cell = torch.where(best >= 0.25, ids[arg], torch.zeros_like(arg))
+        for k, idv in enumerate(ids.tolist()):
+            ys, xs = torch.nonzero(onehot[k], as_tuple=True)
+            if len(xs) < 6:
+                cell[cell == idv] = 0
+                continue
+            flat = int(cover[k].flatten().argmax())
+            cell.view(-1)[flat] = idv
+            bx[idv] = torch.tensor([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=torch.float32)
+        assign[i] = cell
+        boxes.append(bx)
+    return assign, boxes
+
+
+def giou(a, b):
+    ix = (torch.min(a[:, 2], b[:, 2]) - torch.max(a[:, 0], b[:, 0])).clamp(min=0)
+    iy = (torch.min(a[:, 3], b[:, 3]) - torch.max(a[:, 1], b[:, 1])).clamp(min=0)
+    inter = ix * iy
+    area = lambda r: (r[:, 2] - r[:, 0]).clamp(min=0) * (r[:, 3] - r[:, 1]).clamp(min=0)  # noqa: E731
+    union = area(a) + area(b) - inter + 1e-6
+    cw = torch.max(a[:, 2], b[:, 2]) - torch.min(a[:, 0], b[:, 0])
+    ch = torch.max(a[:, 3], b[:, 3]) - torch.min(a[:, 1], b[:, 1])
+    hull = cw * ch + 1e-6
+    return inter / union - (hull - union) / hull
+
+
+def loss_fn(net, x, m, gx, gy):
+    box_raw, cls, coef, protos = net(x)
+    assign, boxes = targets(m)
+    pos = assign > 0
+    npos = max(int(pos.sum()), 1)
+    logit = cls[:, 0]
+    tgt = pos.float()
+    p = torch.sigmoid(logit)
+    ce = F.binary_cross_entropy_with_logits(logit, tgt, reduction="none")
+    pt = p * tgt + (1 - p) * (1 - tgt)
+    focal = (0.25 * tgt + 0.75 * (1 - tgt)) * (1 - pt) ** 2 * ce
+    l_cls = focal.sum() / npos
+    l_box = x.new_zeros(())
+    l_mask = x.new_zeros(())
+    if pos.any():
+        d = ltrb(box_raw).permute(0, 2, 3, 1)  # [B, GH, GW, 4]
+        bi, yi, xi = torch.nonzero(pos, as_tuple=True)
+        cx, cy = gx[yi, xi], gy[yi, xi]
+        dd = d[bi, yi, xi]
+        pred = torch.stack([cx - dd[:, 0], cy - dd[:, 1], cx + dd[:, 2], cy + dd[:, 3]], 1)
+        ids = assign[bi, yi, xi]
+        tb = torch.stack([boxes[int(b)][int(k)] for b, k in zip(bi, ids)])
+        l_box = (1 - giou(pred, tb)).mean() + 0.02 * (pred - tb).abs().mean()
+        # Masks at 1/4: coefficients x prototypes, BCE inside the true box; at most 256
+        # positives a batch (a pile covers hundreds of cells).
+        if len(bi) > 256:
+            pick = torch.randperm(len(bi))[:256]
+            bi, yi, xi, ids, tb = bi[pick], yi[pick], xi[pick], ids[pick], tb[pick]
+        m4 = F.interpolate(m[:, None].float(), size=(PH, PW), mode="nearest")[:, 0].long()
+        c = coef.permute(0, 2, 3, 1)[bi, yi, xi]  # [P, 32]
+        pr = protos[bi]  # [P, 32, PH, PW]
+        logits = torch.einsum("pc,pchw->phw", c, pr)
+        target = (m4[bi] == ids[:, None, None]).float()
+        ys = torch.arange(PH).float()[None, :, None] * 4 + 2
+        xs = torch.arange(PW).float()[None, None, :] * 4 + 2
+        inside = (
+            (xs >= tb[:, 0, None, None]) & (xs < tb[:, 2, None, None])
+            & (ys >= tb[:, 1, None, None]) & (ys < tb[:, 3, None, None])
+        ).float()
+        bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+        l_mask = ((bce * inside).sum((1, 2)) / inside.sum((1, 2)).clamp(min=1)).mean()
+    return l_cls + 2.0 * l_box + 2.0 * l_mask, (l_cls.item(), l_box.item(), l_mask.item())
+
+
+# ---- evaluation -----------------------------------------------------------------------------
+
+
+def predict(exported, x, score_min=0.01, iou_nms=0.5, max_det=100):
+    """Instances per image: list of (score, bool mask [192, 320]) after NMS, as the edge does."""
+    out0, protos = exported(x)
+    results = []
+    ys = torch.arange(IN_H).float()[:, None] + 0.5
+    xs = torch.arange(IN_W).float()[None, :] + 0.5
+    for i in range(x.shape[0]):
+        o = out0[i]
+        score = o[4]
+        keep = score >= score_min
+        if not keep.any():
+            results.append([])
+            continue
+        o = o[:, keep]
+        s = o[4]
+        cx, cy, w, h = o[0], o[1], o[2], o[3]
+        b = torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1)
+        order = torch.argsort(s, descending=True)
+        kept = []
+        for j in order.tolist():
+            if len(kept) == max_det:
+                break
+            if any(float(giou_plain(b[j], b[k])) > iou_nms for k in kept):
+                continue
+            kept.append(j)
+        inst = []
+        for j in kept:
+            logits = torch.einsum("c,chw->hw", o[5:, j], protos[i])[None, None]
+            up = F.interpolate(logits, size=(IN_H, IN_W), mode="bilinear", align_corners=False)[0, 0]
+            bx = b[j]
+            inside = (xs >= bx[0]) & (xs < bx[2]) & (ys >= bx[1]) & (ys < bx[3])
+            mk = (up > 0) & inside
+            if mk.any():
+                inst.append((float(s[j]), mk))
+        results.append(inst)
+    return results
+
+
+def giou_plain(a, b):
+    ix = (torch.min(a[2], b[2]) - torch.max(a[0], b[0])).clamp(min=0)
+    iy = (torch.min(a[3], b[3]) - torch.max(a[1], b[1])).clamp(min=0)
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union.clamp(min=1e-6)
+
+
+def mask_metrics(exported, rgb, mask, min_area=16, batch=16):
+    """COCO-style mask AP50, mAP@[.5:.95] (101-point interpolation) and recall at IoU 0.5, at the
+    model's resolution (320x180 of picture). Logs under `min_area` pixels there are ignored:
+    neither a miss nor, when a prediction matches them, a false positive."""
+    thresholds = np.arange(0.5, 0.96, 0.05)
+    records = {t: [] for t in thresholds}  # (score, is_tp)
+    n_gt = 0
+    for s in range(0, len(rgb), batch):
+        x, m = letterbox_batch(rgb[s : s + batch], mask[s : s + batch])
+        with torch.no_grad():
+            preds = predict(exported, x)
+        for i, inst in enumerate(preds):
+            ids = torch.unique(m[i])
+            ids = ids[ids > 0]
+            gts = [(m[i] == k) for k in ids]
+            small = [int(g.sum()) < min_area for g in gts]
+            n_gt += sum(1 for sm in small if not sm)
+            ious = np.zeros((len(inst), len(gts)))
+            for a, (_, pm) in enumerate(inst):
+                for g, gm in enumerate(gts):
+                    inter = int((pm & gm).sum())
+                    if inter:
+                        ious[a, g] = inter / int((pm | gm).sum())
+            for t in thresholds:
+                used = set()
+                for a, (score, _) in enumerate(inst):
+                    best, arg = 0.0, -1
+                    for g in range(len(gts)):
+                        if g not in used and ious[a, g] >= t and ious[a, g] > best:
+                            best, arg = ious[a, g], g
+                    if arg < 0:
+                        records[t].append((score, 0))
+                    elif small[arg]:
+                        used.add(arg)
+                    else:
+                        used.add(arg)
+                        records[t].append((score, 1))
+    aps, recall50 = [], 0.0
+    for t in thresholds:
+        rec = sorted(records[t], key=lambda r: -r[0])
+        tp = np.cumsum([r[1] for r in rec]) if rec else np.zeros(0)
+        fp = np.cumsum([1 - r[1] for r in rec]) if rec else np.zeros(0)
+        recall = tp / max(n_gt, 1)
+        precision = tp / np.maximum(tp + fp, 1)
+        for k in range(len(precision) - 2, -1, -1):
+            precision[k] = max(precision[k], precision[k + 1])
+        ap = 0.0
+        for r in np.linspace(0, 1, 101):
+            idx = np.searchsorted(recall, r, side="left")
+            ap += precision[idx] if idx < len(precision) else 0.0
+        aps.append(ap / 101)
+        if abs(t - 0.5) < 1e-9:
+            recall50 = float(recall[-1]) if len(recall) else 0.0
+    return {
+        "AP50": 100 * aps[0],
+        "mAP": 100 * float(np.mean(aps)),
+        "recall50": 100 * recall50,
+        "logs": n_gt,
+        "frames": len(rgb),
+    }
+
+
+# ---- main -----------------------------------------------------------------------------------
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=pathlib.Path, required=True)
+    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("models/logseg-v1.onnx"))
+    ap.add_argument("--minutes", type=float, default=40.0, help="training time budget")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--eval-only", action="store_true", help="evaluate --out (a checkpoint beside it)")
+    args = ap.parse_args()
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    gen = torch.Generator().manual_seed(args.seed)
+    train = np.load(args.data / "train.npz")
+    rgb, mask = train["rgb"], train["mask"]
+    net = LogSeg()
+    ckpt = args.out.with_suffix(".pt")
+    params = sum(p.numel() for p in net.parameters())
+    print(f"logseg: {params / 1e6:.2f} M parameters, {len(rgb)} training frames", file=sys.stderr)
+    log = {"parameters": params, "train_frames": int(len(rgb)), "seed": args.seed}
+    if not args.eval_only:
+        opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=5e-4)
+        gx, gy = grid()
+        budget_s = args.minutes * 60
+        start = time.time()
+        step, epoch = 0, 0
+        rng = np.random.default_rng(args.seed)
+        net.train()
+        done = False
+        while not done:
+            order = rng.permutation(len(rgb))
+            for s in range(0, len(order) - args.batch + 1, args.batch):
+                elapsed = time.time() - start
+                if elapsed > budget_s:
+                    done = True
+                    break
+                frac = elapsed / budget_s
+                lr = args.lr * (min(1.0, step / 100) * 0.5 * (1 + math.cos(math.pi * frac)))
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                idx = np.sort(order[s : s + args.batch])
+                x, m = letterbox_batch(rgb[idx], mask[idx])
+                x, m = augment(x, m, gen)
+                loss, parts = loss_fn(net, x, m, gx, gy)
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+                opt.step()
+                step += 1
+                if step % 20 == 0:
+                    print(
+                        f"\rstep {step} epoch {epoch} {elapsed / 60:.1f}/{args.minutes:.0f} min "
+                        f"loss {float(loss):.3f} (cls {parts[0]:.3f} box {parts[1]:.3f} mask {parts[2]:.3f}) lr {lr:.2e}",
+                        end="",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+            epoch += 1
+        print(file=sys.stderr)
+        log.update({"steps": step, "epochs": epoch, "train_minutes": (time.time() - start) / 60})
+        torch.save(net.state_dict(), ckpt)
+    else:
+        net.load_state_dict(torch.load(ckpt))
+    net.eval()
+    exported = Exported(net).eval()
+    dummy = torch.zeros(1, 3, IN_H, IN_W)
+    torch.onnx.export(
+        exported,
+        (dummy,),
+        str(args.out),
+        input_names=["images"],
+        output_names=["output0", "output1"],
+        opset_version=17,
+        dynamo=False,
+    )
+    print(f"exported {args.out} ({args.out.stat().st_size / 1e6:.2f} MB)", file=sys.stderr)
+    metrics = {}
+    for name in ["test", "sparse", "dense", "unorganized"]:
+        f = args.data / f"{name}.npz"
+        if f.exists():
+            d = np.load(f)
+            metrics[name] = mask_metrics(exported, d["rgb"], d["mask"])
+            print(f"{name}: {json.dumps(metrics[name])}", file=sys.stderr)
+    log["metrics"] = metrics
+    args.out.with_suffix(".metrics.json").write_text(json.dumps(log, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
