@@ -201,13 +201,21 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
     let files = recordings_in(dir.path()).unwrap();
     assert_eq!(files.len(), 2, "{files:?}");
 
+    if read_back_with_the_rerun_cli(&files[0]) {
+        check_a_cut_recording(&files[0], dir.path());
+    }
+}
+
+/// `rerun rrd verify` accepts the file and `rerun rrd print` finds every view's entity and the
+/// rejected label; `false` (SKIPPED) without the rerun CLI.
+fn read_back_with_the_rerun_cli(file: &std::path::Path) -> bool {
     let Ok(out) = Command::new("rerun")
         .args(["rrd", "verify"])
-        .arg(&files[0])
+        .arg(file)
         .output()
     else {
         println!("SKIPPED: the rerun CLI is not installed (pip install rerun-sdk==0.36.3)");
-        return;
+        return false;
     };
     assert!(
         out.status.success(),
@@ -217,7 +225,7 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
     );
     let out = Command::new("rerun")
         .args(["rrd", "print", "--verbose"])
-        .arg(&files[0])
+        .arg(file)
         .output()
         .unwrap();
     let printed =
@@ -241,7 +249,7 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
     // The labels themselves: the data, printed at the most verbose level.
     let out = Command::new("rerun")
         .args(["rrd", "print", "-vvv"])
-        .arg(&files[0])
+        .arg(file)
         .output()
         .unwrap();
     let printed = String::from_utf8_lossy(&out.stdout);
@@ -252,7 +260,7 @@ fn a_machine_session_becomes_one_rrd_with_every_view() {
     );
     println!("rerun rrd verify: ok; entities present");
 
-    check_a_cut_recording(&files[0], dir.path());
+    true
 }
 
 /// What a reader makes of a recording cut short (an operator killed mid-write).
