@@ -208,11 +208,6 @@ impl Authority {
         &self.choices
     }
 
-    /// Whether the controlling operator rejected this candidate.
-    pub fn is_rejected(&self, candidate: CandidateId) -> bool {
-        self.candidates.get(candidate).is_some_and(|r| r.rejected)
-    }
-
     /// Forgets the choices (control changed hands: they were the previous holder's).
     fn clear_choices(&mut self, effects: &mut Effects) {
         if !self.choices.is_empty() {
@@ -569,14 +564,11 @@ impl Authority {
                 Ok(None)
             }
             Action::Reject { candidate } => {
-                if !self.candidates.mark_rejected(candidate) {
+                // Its logs are what is rejected (a new frame gives the same log a new
+                // candidate id).
+                let Some(tracks) = self.candidates.get(candidate).map(|r| r.tracks.clone()) else {
                     return Err(RejectReason::UnknownCandidate { candidate });
-                }
-                let tracks = self
-                    .candidates
-                    .get(candidate)
-                    .map(|r| r.tracks.clone())
-                    .unwrap_or_default();
+                };
                 for track in tracks {
                     if self.choices.selected_track == Some(track) {
                         self.choices.selected_track = None;

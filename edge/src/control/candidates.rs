@@ -42,8 +42,6 @@ pub struct CandidateRecord {
     pub last_published: Instant,
     pub ttl: Duration,
     pub status: CandidateStatus,
-    /// The controlling operator sent `Reject` for it (advisory, for the selection stage).
-    pub rejected: bool,
 }
 
 /// Why a candidate cannot be approved now.
@@ -141,7 +139,6 @@ impl CandidateTable {
                 last_published: now,
                 ttl: ttl_of(c, cfg),
                 status: CandidateStatus::Live,
-                rejected: false,
             });
         }
         self.latest_tracks = msg
@@ -207,14 +204,6 @@ impl CandidateTable {
                 r.status = CandidateStatus::Used;
             }
         }
-    }
-
-    /// Marks a known candidate rejected; `false` if unknown.
-    pub fn mark_rejected(&mut self, id: CandidateId) -> bool {
-        self.records.get_mut(&id).is_some_and(|r| {
-            r.rejected = true;
-            true
-        })
     }
 
     /// Whether `track` was among the logs of the latest candidates message.

@@ -772,7 +772,7 @@ fn reject_marks_a_known_candidate() {
         },
     );
     accepted(&r);
-    assert!(rig.auth.is_rejected(CandidateId(1)));
+    assert!(rig.auth.choices().rejected_tracks.contains(&TrackId(1)));
     // Rejecting the candidate rejects its log, and unselects it.
     assert_eq!(
         r.effects.events.last(),
