@@ -287,7 +287,7 @@ def giou_plain(a, b):
     return inter / union.clamp(min=1e-6)
 
 
-def mask_metrics(exported, rgb, mask, min_area=16, batch=16):
+def mask_metrics(exported, rgb, mask, min_area=16, batch=16, iou_nms=0.5):
     """COCO-style mask AP50, mAP@[.5:.95] (101-point interpolation) and recall at IoU 0.5, at the
     model's resolution (320x180 of picture). Logs under `min_area` pixels there are ignored:
     neither a miss nor, when a prediction matches them, a false positive."""
@@ -297,7 +297,7 @@ def mask_metrics(exported, rgb, mask, min_area=16, batch=16):
     for s in range(0, len(rgb), batch):
         x, m = letterbox_batch(rgb[s : s + batch], mask[s : s + batch])
         with torch.no_grad():
-            preds = predict(exported, x)
+            preds = predict(exported, x, iou_nms=iou_nms)
         for i, inst in enumerate(preds):
             ids = torch.unique(m[i])
             ids = ids[ids > 0]
@@ -361,13 +361,28 @@ def main():
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--eval-only", action="store_true", help="evaluate --out (a checkpoint beside it)")
+    ap.add_argument(
+        "--eval-only",
+        action="store_true",
+        help="no training, no export: evaluate the checkpoint beside --out (OUT.pt) and print the metrics",
+    )
+    ap.add_argument("--eval-nms-iou", type=float, default=0.5, help="NMS box IoU of the evaluation")
+    ap.add_argument("--eval-min-area", type=int, default=16, help="logs smaller (pixels at 320x180) are ignored")
+    ap.add_argument("--eval-frames", type=int, default=None, help="evaluate the first N frames of each set")
+    ap.add_argument(
+        "--export-at",
+        default=None,
+        metavar="WxH",
+        help="with --eval-only: export the checkpoint's weights at another input size to --export-to, then stop",
+    )
+    ap.add_argument("--export-to", type=pathlib.Path, default=None)
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(args.seed)
     train = np.load(args.data / "train.npz")
-    rgb, mask = train["rgb"], train["mask"]
+    # Only training reads the training frames (1.5 GB).
+    rgb, mask = (train["rgb"], train["mask"]) if not (args.eval_only or args.export_at) else ([], [])
     net = LogSeg()
     ckpt = args.out.with_suffix(".pt")
     params = sum(p.numel() for p in net.parameters())
@@ -417,27 +432,48 @@ def main():
     else:
         net.load_state_dict(torch.load(ckpt))
     net.eval()
+    if args.export_at:
+        # The network is fully convolutional: only the candidate grid changes with the size.
+        global IN_W, IN_H, GW, GH
+        IN_W, IN_H = (int(v) for v in args.export_at.lower().split("x"))
+        GW, GH = IN_W // STRIDE, IN_H // STRIDE
+        export(Exported(net).eval(), args.export_to)
+        return
     exported = Exported(net).eval()
-    dummy = torch.zeros(1, 3, IN_H, IN_W)
-    torch.onnx.export(
-        exported,
-        (dummy,),
-        str(args.out),
-        input_names=["images"],
-        output_names=["output0", "output1"],
-        opset_version=17,
-        dynamo=False,
-    )
-    print(f"exported {args.out} ({args.out.stat().st_size / 1e6:.2f} MB)", file=sys.stderr)
+    if not args.eval_only:
+        export(exported, args.out)
     metrics = {}
     for name in ["test", "sparse", "dense", "unorganized"]:
         f = args.data / f"{name}.npz"
         if f.exists():
             d = np.load(f)
-            metrics[name] = mask_metrics(exported, d["rgb"], d["mask"])
+            n = args.eval_frames or len(d["rgb"])
+            metrics[name] = mask_metrics(
+                exported,
+                d["rgb"][:n],
+                d["mask"][:n],
+                min_area=args.eval_min_area,
+                iou_nms=args.eval_nms_iou,
+            )
             print(f"{name}: {json.dumps(metrics[name])}", file=sys.stderr)
+    if args.eval_only:
+        print(json.dumps(metrics, indent=1))
+        return
     log["metrics"] = metrics
     args.out.with_suffix(".metrics.json").write_text(json.dumps(log, indent=1) + "\n")
+
+
+def export(exported, path):
+    torch.onnx.export(
+        exported,
+        (torch.zeros(1, 3, IN_H, IN_W),),
+        str(path),
+        input_names=["images"],
+        output_names=["output0", "output1"],
+        opset_version=17,
+        dynamo=False,
+    )
+    print(f"exported {path} ({path.stat().st_size / 1e6:.2f} MB, input {IN_W}x{IN_H})", file=sys.stderr)
 
 
 if __name__ == "__main__":
