@@ -532,6 +532,7 @@ impl Renderer {
         let mut t_best = vec![0.0f64; w];
         let mut hit = vec![HIT_SKY; w];
         let mut surface = vec![ConeSurface::Side; w];
+        let mut ground: Vec<GroundPx> = Vec::with_capacity(w);
         for r in 0..rows {
             let v = v0 + r;
             let row_dir0 = rot * Vector3::new(-k.cx / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
@@ -564,6 +565,28 @@ impl Renderer {
             let row_off = r * w;
             let d0: V3 = row_dir0.cast();
             let pixel0 = (v * w) as u64;
+            // The ground's shading in passes over the row (normals, albedo, shadow), each
+            // with a short loop body, so the CPU overlaps neighbouring pixels' long latency
+            // chains (square roots, divisions, table loads) instead of running one pixel's
+            // whole shading after another's.
+            ground.clear();
+            ground.extend((0..w).filter(|&u| hit[u] == HIT_GROUND).map(|u| {
+                let d = d0 + du_f * (u as u32) as f32;
+                GroundPx {
+                    p: ctx.origin + d * (t_best[u] as f32),
+                    ..GroundPx::default()
+                }
+            }));
+            for g in ground.iter_mut() {
+                g.n = ctx.world.ground.normal_f32(g.p.x, g.p.y);
+            }
+            for g in ground.iter_mut() {
+                (g.albedo, g.texture) = self.ground_albedo(ctx, g.p.x, g.p.y);
+            }
+            for g in ground.iter_mut() {
+                g.lit = Self::sun_visible(ctx, &g.p, &g.n);
+            }
+            let mut next_ground = ground.iter();
             for u in 0..w {
                 let d = d0 + du_f * (u as u32) as f32;
                 let i = row_off + u;
@@ -573,7 +596,16 @@ impl Renderer {
                     let t = t_best[u] as f32;
                     let p = ctx.origin + d * t;
                     let (mut shade, id) = if hit[u] == HIT_GROUND {
-                        (self.ground(ctx, &p), 0)
+                        // Every ground pixel of the row is in `ground`, in column order.
+                        let g = next_ground.next().unwrap_or(&GROUND_PX_UNSEEN);
+                        let (rgb, light) = Self::light_with(ctx, &g.n, g.albedo, g.lit);
+                        (
+                            Shade {
+                                rgb,
+                                matchability: g.texture * light,
+                            },
+                            0,
+                        )
                     } else {
                         let prim = &ctx.scene.prims[hit[u] as usize];
                         self.object(ctx, prim, &p, surface[u])
@@ -637,12 +669,25 @@ impl Renderer {
     #[allow(clippy::inline_always)]
     #[inline(always)]
     fn light(ctx: &FrameCtx<'_>, p: &V3, n: &V3, albedo: [f32; 3]) -> ([f32; 3], f32) {
-        let cos = n.dot(&ctx.towards_sun).max(0.0);
-        let lit = if cos > 0.0 {
+        Self::light_with(ctx, n, albedo, Self::sun_visible(ctx, p, n))
+    }
+
+    /// Fraction of the sun's light reaching a point `p` with normal `n` (0 facing away).
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
+    fn sun_visible(ctx: &FrameCtx<'_>, p: &V3, n: &V3) -> f32 {
+        if n.dot(&ctx.towards_sun) > 0.0 {
             ctx.scene.shadow.light(&(p + n * 0.03))
         } else {
             0.0
-        };
+        }
+    }
+
+    /// [`Renderer::light`] with the sun's visibility `lit` known.
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
+    fn light_with(ctx: &FrameCtx<'_>, n: &V3, albedo: [f32; 3], lit: f32) -> ([f32; 3], f32) {
+        let cos = n.dot(&ctx.towards_sun).max(0.0);
         let direct = cos * lit * ctx.sun_strength;
         let sky = 0.55 + 0.45 * n.z;
         let mut rgb = [0.0f32; 3];
@@ -654,9 +699,10 @@ impl Renderer {
         (rgb, 0.35 + 0.65 * brightness)
     }
 
-    fn ground(&self, ctx: &FrameCtx<'_>, p: &V3) -> Shade {
+    /// The ground's albedo and texture contrast at world `(x, y)`.
+    #[inline]
+    fn ground_albedo(&self, ctx: &FrameCtx<'_>, x: f32, y: f32) -> ([f32; 3], f32) {
         let tex = &self.textures;
-        let (x, y) = (p.x, p.y);
         let patch = tex.patches.sample_f32(x * 42.0, y * 42.0);
         let grain = tex.grain.sample_nearest_f32(x * 300.0, y * 300.0);
         let on_road = ctx
@@ -703,12 +749,7 @@ impl Renderer {
                 }
             }
         };
-        let n = ctx.world.ground.normal_f32(x, y);
-        let (rgb, light) = Self::light(ctx, p, &n, albedo);
-        Shade {
-            rgb,
-            matchability: texture * light,
-        }
+        (albedo, texture)
     }
 
     fn object(
@@ -811,6 +852,25 @@ impl Renderer {
         )
     }
 }
+
+/// A ground pixel of the row being shaded, between the shading passes.
+#[derive(Clone, Copy, Debug, Default)]
+struct GroundPx {
+    p: V3,
+    n: V3,
+    albedo: [f32; 3],
+    texture: f32,
+    lit: f32,
+}
+
+/// Never read in practice (every ground pixel of a row is in the row's list); black if it were.
+const GROUND_PX_UNSEEN: GroundPx = GroundPx {
+    p: V3::new(0.0, 0.0, 0.0),
+    n: V3::new(0.0, 0.0, 1.0),
+    albedo: [0.0; 3],
+    texture: 0.0,
+    lit: 0.0,
+};
 
 const HIT_SKY: u32 = u32::MAX;
 const HIT_GROUND: u32 = u32::MAX - 1;
