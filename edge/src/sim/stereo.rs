@@ -155,6 +155,7 @@ pub fn measure_depth(
     run_jobs(jobs, threads, |(band, rows)| {
         let mut occluded = vec![false; w];
         let mut disparity = vec![0.0f32; w];
+        let mut draws = vec![(0u64, 0.0f32); w];
         for (r, row_out) in rows.chunks_mut(w).enumerate() {
             let v = band * band_rows + r;
             let row = &depth_true_m[v * w..(v + 1) * w];
@@ -175,18 +176,24 @@ pub fn measure_depth(
                     params.occlusion_holes && (u_right < 0.0 || u_right > min_right + 0.5);
                 min_right = min_right.min(u_right);
             }
+            // Every pixel's random numbers come from its own counter-based stream, so noise
+            // does not shift when a hole appears elsewhere, and a pixel's draws do not depend
+            // on the order pixels are visited in. They are drawn in a pass of their own, whose
+            // short loop body lets the CPU overlap neighbouring pixels' hash chains.
+            for u in 0..w {
+                if row[u] > 0.0 && !occluded[u] {
+                    let mut rng = PixelRng::new(pixel_key, (v * w + u) as u64);
+                    let bits = rng.next();
+                    draws[u] = (bits, StandardNormal.sample(&mut rng));
+                }
+            }
             for u in 0..w {
                 let mut z = row[u];
                 if z <= 0.0 || occluded[u] {
                     row_out[u] = 0.0;
                     continue;
                 }
-                // Every pixel's random numbers come from its own counter-based stream, so
-                // noise does not shift when a hole appears elsewhere, and a pixel's draws do
-                // not depend on the order pixels are visited in.
-                let mut rng = PixelRng::new(pixel_key, (v * w + u) as u64);
-                let bits = rng.next();
-                let n_white: f32 = StandardNormal.sample(&mut rng);
+                let (bits, n_white): (u64, f32) = draws[u];
                 let r_fly = unit_f32(bits as u32);
                 let r_drop = unit_f32((bits >> 32) as u32);
                 // 2. Flying pixels.
