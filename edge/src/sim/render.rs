@@ -533,6 +533,7 @@ impl Renderer {
         let mut hit = vec![HIT_SKY; w];
         let mut surface = vec![ConeSurface::Side; w];
         let mut ground: Vec<GroundPx> = Vec::with_capacity(w);
+        let mut linear = vec![[0.0f32; 3]; w];
         for r in 0..rows {
             let v = v0 + r;
             let row_dir0 = rot * Vector3::new(-k.cx / k.fx, (v as f64 - k.cy) / k.fy, 1.0);
@@ -622,11 +623,15 @@ impl Renderer {
                 job.depth[i] = depth;
                 job.mask[i] = id;
                 job.matchability[i] = (shade.matchability.clamp(0.0, 1.0) * 255.0) as u8;
-                // Exposure, vignetting, filmic roll-off + gamma (one table), sensor noise.
+                linear[u] = shade.rgb;
+            }
+            // Exposure, vignetting, filmic roll-off + gamma (one table), sensor noise: a pass
+            // of its own (independent pixels, short body).
+            let row_rgb = &mut job.rgb[row_off * 3..(row_off + w) * 3];
+            for (u, (px, lin)) in row_rgb.chunks_exact_mut(3).zip(&linear).enumerate() {
                 let gain = ctx.exposure * (vig_row - ctx.vig_u[u]);
                 let hsh = mix64(ctx.frame_seed ^ (pixel0 + u as u64).wrapping_mul(0x9E37_79B9));
-                let px = &mut job.rgb[i * 3..i * 3 + 3];
-                for (c, (out, &lin)) in px.iter_mut().zip(&shade.rgb).enumerate() {
+                for (c, (out, &lin)) in px.iter_mut().zip(lin).enumerate() {
                     let noise = ((hsh >> (c * 16)) & 7) as i16 - 3;
                     *out = (i16::from(self.gamma.encode(lin * gain)) + noise).clamp(0, 255) as u8;
                 }
