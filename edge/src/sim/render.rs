@@ -7,8 +7,9 @@
 //! analytic ray / truncated-cone test prepared per frame and row (a few multiply-adds per
 //! pixel), an orthographic sun shadow map built once per world and stored in tiles (a lookup
 //! per pixel instead of shadow rays; empty tiles end at a small index), precomputed noise
-//! tables, a gamma table, shading in `f32` with 32-bit integer indices, and row bands rendered
-//! on a few named threads.
+//! tables, a gamma table, shading in `f32` with 32-bit integer indices, the ground's shading
+//! and the tone mapping as separate passes over each row (short loop bodies, so the CPU overlaps
+//! neighbouring pixels), and row bands rendered on a few named threads.
 
 use nalgebra::{Isometry3, Point3, Vector3};
 
