@@ -8,7 +8,8 @@ use std::time::Instant;
 
 use loggrip_common::graspable::{self, Frustum, Grapple, GraspClass, GraspConditions};
 use loggrip_common::protocol::edge_to_operator::{
-    DetectedLog, Detections, GraspVerdict, GripCandidate, GripCandidates, GripMethod, LogSummary,
+    DetectedLog, Detections, GraspVerdict, GripCandidate, GripCandidates, GripMethod,
+    GripUncertainty, LogSummary,
 };
 use loggrip_common::protocol::{BoxPx, CandidateId, Pose, RleMask};
 use nalgebra::Vector3;
@@ -174,7 +175,13 @@ impl Pipeline {
                 axis_world: estimate.axis_in_world.into_inner().into(),
                 range_m: estimate.range_m as f32,
                 grasp: self_verdict(&self.config.grapple, estimate),
-                uncertainty: None,
+                uncertainty: estimate
+                    .sigma_m
+                    .map(|[radial, axial, vertical]| GripUncertainty {
+                        radial_m: radial as f32,
+                        axial_m: axial as f32,
+                        vertical_m: vertical as f32,
+                    }),
                 ttl_ms: self.config.candidate_ttl_ms,
             });
         }
@@ -293,24 +300,37 @@ fn detections(
 /// instead; this is what the operator sees before a grip.
 fn self_verdict(grapple: &Grapple, estimate: &GripEstimate) -> GraspVerdict {
     let axis: Vector3<f64> = estimate.axis_in_world.into_inner();
-    let half_length_m = (estimate.extent_m[0] / 2.0).max(0.05);
-    let radius_m = (estimate.extent_m[1] / 2.0).clamp(0.03, 0.5);
-    let log = Frustum {
-        small_end: estimate.centroid_in_world - axis * half_length_m,
-        large_end: estimate.centroid_in_world + axis * half_length_m,
-        small_radius_m: radius_m,
-        large_radius_m: radius_m,
+    let log = match &estimate.log_model {
+        // The method's own model of the whole log.
+        Some(model) => Frustum {
+            small_end: model.small_end,
+            large_end: model.large_end,
+            small_radius_m: model.small_radius_m,
+            large_radius_m: model.large_radius_m,
+        },
+        // The paper's: a cylinder around the visible points.
+        None => {
+            let half_length_m = (estimate.extent_m[0] / 2.0).max(0.05);
+            let radius_m = (estimate.extent_m[1] / 2.0).clamp(0.03, 0.5);
+            Frustum {
+                small_end: estimate.centroid_in_world - axis * half_length_m,
+                large_end: estimate.centroid_in_world + axis * half_length_m,
+                small_radius_m: radius_m,
+                large_radius_m: radius_m,
+            }
+        }
     };
+    let probability = estimate.grasp_probability.map(|p| p as f32);
     match graspable::judge_estimate(grapple, &estimate.grip_point_in_world, &axis, &log) {
         Some((_, verdict)) => GraspVerdict {
             verdict: verdict.class,
             conditions: verdict.centre,
-            probability: None,
+            probability,
         },
         None => GraspVerdict {
             verdict: GraspClass::Outside,
             conditions: GraspConditions::default(),
-            probability: None,
+            probability,
         },
     }
 }

@@ -45,7 +45,8 @@ pub struct RunArgs {
     #[command(flatten)]
     pub segmenter: methods::SegmenterArgs,
 
-    /// Grip method: `paper` (the published method).
+    /// Grip method: `paper` (the published method) or `fused` (ground rejection, a whole-log
+    /// model fused over time, uncertainty and grasp probability; docs/evaluation.md).
     #[arg(long, default_value = "paper", value_name = "NAME")]
     pub method: String,
 
@@ -225,7 +226,8 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
     let segmenter = methods::build_segmenter(&args.segmenter, args.seed.unwrap_or(0))?;
     let method = match args.method.as_str() {
         "paper" => GripMethod::Paper,
-        other => anyhow::bail!("unknown method `{other}`: expected `paper`"),
+        "fused" => GripMethod::Fused,
+        other => anyhow::bail!("unknown method `{other}`: expected `paper` or `fused`"),
     };
     let selection = methods::selection(args.min_score)?;
     let estimator = methods::build_method(&args.method, selection)?;

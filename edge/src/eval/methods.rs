@@ -1,18 +1,19 @@
-//! The grip methods and segmenters `eval` can run, by name. A new method (e.g. a `fused`
-//! estimator) is one more entry in [`METHODS`] and one arm in [`build_method`]; `--method all`
-//! then runs it beside the others on the same frames and segmentation.
+//! The grip methods and segmenters `eval` can run, by name. A method is one entry in
+//! [`METHODS`] and one arm in [`build_method`]; `--method all` runs every one side by side on
+//! the same frames and segmentation.
 
 use std::path::PathBuf;
 
 use super::pipeline::EvalError;
 use crate::frame::Segmenter;
+use crate::grip::fused::{FusedConfig, FusedEstimator};
 use crate::grip::paper::{PaperConfig, PaperEstimator};
 use crate::grip::{GripEstimator, SelectionConfig};
 use crate::segment::onnx::{Backend, DecodeConfig, OnnxSegmenter};
 use crate::segment::{DetectorErrorModel, OracleSegmenter};
 
 /// Every grip method, in report order.
-pub const METHODS: &[&str] = &["paper"];
+pub const METHODS: &[&str] = &["paper", "fused"];
 
 /// Every segmenter: `oracle` = truth mask + the default detector error model; `perfect` = the
 /// truth mask untouched (an upper bound, not comparable with the paper); `onnx` = a trained
@@ -74,6 +75,10 @@ pub fn build_method(
         "paper" => Ok(Box::new(PaperEstimator::new(PaperConfig {
             selection,
             ..PaperConfig::default()
+        }))),
+        "fused" => Ok(Box::new(FusedEstimator::new(FusedConfig {
+            selection,
+            ..FusedConfig::default()
         }))),
         _ => Err(EvalError::UnknownMethod {
             name: name.to_owned(),

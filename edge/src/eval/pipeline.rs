@@ -21,7 +21,7 @@ use indicatif::ProgressBar;
 use loggrip_common::graspable::Grapple;
 
 use super::report::{
-    AccuracyReport, EvalReport, MethodReport, StageMs, StageTimes, percentile_stat,
+    AccuracyReport, EvalReport, MethodReport, StageMs, StageTimes, WithinSigma, percentile_stat,
 };
 use super::{ErrorAccumulator, TruthGrip, estimate_error, true_grips};
 use crate::frame::{Frame, Instance, LogTruth, Segmenter};
@@ -82,6 +82,19 @@ pub struct EstimateLine {
     pub grip_axis: Option<[f64; 3]>,
     /// Unit log axis.
     pub axis: [f64; 3],
+    /// One-sigma uncertainty (radial, axial, vertical; m), when the method reports it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sigma: Option<[f64; 3]>,
+    /// Probability of a successful grip, when the method reports it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grasp_probability: Option<f64>,
+    /// Whether the small and the large end were seen, when the method models the whole log.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ends_seen: Option<[bool; 2]>,
+    /// Error against the nearest true grip point (axial, radial, vertical; m, world frame),
+    /// for the scored estimates (candidates and proposals).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<[f64; 3]>,
 }
 
 impl EstimateLine {
@@ -97,6 +110,10 @@ impl EstimateLine {
             grip_surface: [p.x, p.y, p.z],
             grip_axis: e.axis_point_in_world.map(|q| [q.x, q.y, q.z]),
             axis: [a.x, a.y, a.z],
+            sigma: e.sigma_m,
+            grasp_probability: e.grasp_probability,
+            ends_seen: e.log_model.map(|m| m.ends_seen),
+            error: None,
         }
     }
 }
@@ -122,6 +139,12 @@ pub mod skip {
 struct MethodState {
     estimator: Box<dyn GripEstimator + Send>,
     proposals: ErrorAccumulator,
+    /// The proposals in the machine's frame (SLAM drift removed, see [`MethodReport::machine_frame`]).
+    proposals_machine: ErrorAccumulator,
+    /// Proposals with a reported sigma, and how many errors fell within one sigma per axis
+    /// (radial, axial, vertical).
+    sigma_checked: u64,
+    within_sigma: [u64; 3],
     candidates: ErrorAccumulator,
     grip_ms: Vec<f64>,
     skips: SkipCounts,
@@ -134,6 +157,9 @@ impl MethodState {
         Self {
             estimator,
             proposals: ErrorAccumulator::default(),
+            proposals_machine: ErrorAccumulator::default(),
+            sigma_checked: 0,
+            within_sigma: [0; 3],
             candidates: ErrorAccumulator::default(),
             grip_ms: Vec::new(),
             skips: SkipCounts::default(),
@@ -157,21 +183,34 @@ impl MethodState {
         let out = estimate_frame(self.estimator.as_mut(), frame, instances, tracks);
         self.grip_ms.push(ms_since(started));
         self.skips.merge(&out.skips);
+        // Through the frame's own (drifting) pose into the camera, then out with the true pose:
+        // where the estimate is relative to the machine, which is what the crane acts on.
+        let true_from_slam = frame
+            .truth
+            .as_ref()
+            .and_then(|t| t.world_from_camera)
+            .map(|truth| truth * frame.world_from_camera.inverse());
         for (index, e) in out.estimates.iter().enumerate() {
             let proposed = out.proposed == Some(index);
+            let scored = e.candidate || proposed;
+            let error = if scored {
+                estimate_error(
+                    &e.grip_point_in_world,
+                    &e.axis_in_world,
+                    truths,
+                    &config.grapple,
+                )
+            } else {
+                None
+            };
             if let Some(sink) = hooks.estimates.as_mut() {
-                let line = EstimateLine::new(frame, self.estimator.name(), e, proposed);
+                let mut line = EstimateLine::new(frame, self.estimator.name(), e, proposed);
+                line.error = error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
                 write_line(&mut **sink, &line)?;
             }
-            if !e.candidate && !proposed {
+            if !scored {
                 continue;
             }
-            let error = estimate_error(
-                &e.grip_point_in_world,
-                &e.axis_in_world,
-                truths,
-                &config.grapple,
-            );
             if let Some(error) = &error {
                 self.candidates.add(error);
             }
@@ -180,6 +219,23 @@ impl MethodState {
                 match &error {
                     Some(error) => self.proposals.add(error),
                     None => self.unscored += 1,
+                }
+                if let Some(correction) = &true_from_slam
+                    && let Some(machine) = estimate_error(
+                        &(correction * e.grip_point_in_world),
+                        &(correction * e.axis_in_world.into_inner()),
+                        truths,
+                        &config.grapple,
+                    )
+                {
+                    self.proposals_machine.add(&machine);
+                    if let Some(sigma) = e.sigma_m {
+                        self.sigma_checked += 1;
+                        let errs = [machine.radial_m, machine.axial_m, machine.vertical_m];
+                        for ((count, err), s) in self.within_sigma.iter_mut().zip(errs).zip(sigma) {
+                            *count += u64::from(err.abs() <= s);
+                        }
+                    }
                 }
             }
         }
@@ -209,6 +265,16 @@ impl MethodState {
             },
             skips,
             all_candidates: AccuracyReport::from(&self.candidates.summary()),
+            machine_frame: AccuracyReport::from(&self.proposals_machine.summary()),
+            within_one_sigma: (self.sigma_checked > 0).then(|| {
+                let pct = |n: u64| 100.0 * n as f64 / self.sigma_checked as f64;
+                WithinSigma {
+                    estimates: self.sigma_checked,
+                    radial_pct: pct(self.within_sigma[0]),
+                    axial_pct: pct(self.within_sigma[1]),
+                    vertical_pct: pct(self.within_sigma[2]),
+                }
+            }),
         };
         (self.estimator.name().to_owned(), report)
     }

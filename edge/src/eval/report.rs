@@ -10,7 +10,9 @@
 //!                        "on_border_pct", "frames_with_proposal"*,
 //!                        "stage_ms": {"segment": {median, p95}, "track": {..}, "grip": {..}},
 //!                        "skips"* {reason: count},
-//!                        "all_candidates"* {estimates, rmse_m, rmse_rad, ...}}}}
+//!                        "all_candidates"* {estimates, rmse_m, rmse_rad, ...},
+//!                        "machine_frame"* {same keys}, "within_one_sigma"* {estimates,
+//!                        radial_pct, axial_pct, vertical_pct} (methods with a sigma only)}}}
 //! ```
 //!
 //! Every number is finite: an experiment without estimates reports zeros and `estimates: 0`.
@@ -118,6 +120,25 @@ pub struct MethodReport {
     pub skips: BTreeMap<String, u64>,
     /// Over every candidate estimate (several per frame): NOT the paper's count.
     pub all_candidates: AccuracyReport,
+    /// The proposals again, in the machine's frame: each estimate taken back into the camera
+    /// with the frame's (drifting) SLAM pose and out with the true pose, so SLAM drift, which
+    /// moves estimate and machine alike and which the crane never sees, is left out. Zeros when
+    /// the source has no true poses.
+    #[serde(default)]
+    pub machine_frame: AccuracyReport,
+    /// For a method that reports its uncertainty: the share of proposal errors (machine frame)
+    /// within one reported sigma, per axis (about 68 % when the sigmas are calibrated).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_one_sigma: Option<WithinSigma>,
+}
+
+/// Calibration of a method's reported uncertainty.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WithinSigma {
+    pub estimates: u64,
+    pub radial_pct: f64,
+    pub axial_pct: f64,
+    pub vertical_pct: f64,
 }
 
 /// The result of one `eval` run.
@@ -254,6 +275,26 @@ impl EvalReport {
             None,
             "on the border (%)",
         ));
+        let machine = |label: &str, f: &dyn Fn(&AccuracyReport) -> f64| {
+            let mut row = vec![label.to_owned()];
+            row.extend(self.methods.values().map(|m| m3(f(&m.machine_frame))));
+            if paper.is_some() {
+                row.push("-".to_owned());
+            }
+            row
+        };
+        rows.push(machine("machine frame: RMSE radial (m)", &|a| {
+            a.rmse_m.radial
+        }));
+        rows.push(machine("machine frame: RMSE axial (m)", &|a| {
+            a.rmse_m.axial
+        }));
+        rows.push(machine("machine frame: RMSE vertical (m)", &|a| {
+            a.rmse_m.vertical
+        }));
+        rows.push(machine("machine frame: graspable (%)", &|a| {
+            a.graspable_pct
+        }));
         self.push_stage_rows(&mut rows, paper.is_some());
 
         let mut out = String::new();
@@ -271,6 +312,29 @@ impl EvalReport {
             );
         }
         self.push_method_notes(&mut out);
+        if let (Some(p), Some(f)) = (self.methods.get("paper"), self.methods.get("fused"))
+            && f.accuracy.estimates > 0
+        {
+            let ratio = |a: f64, b: f64| {
+                if b > 0.0 {
+                    format!("{:.1}", a / b)
+                } else {
+                    "-".to_owned()
+                }
+            };
+            let (pa, fa) = (&p.accuracy.rmse_m, &f.accuracy.rmse_m);
+            let (pm, fm) = (&p.machine_frame.rmse_m, &f.machine_frame.rmse_m);
+            let _ = writeln!(
+                out,
+                "paper / fused RMSE: radial {}, axial {}, vertical {} (machine frame: {}, {}, {})",
+                ratio(pa.radial, fa.radial),
+                ratio(pa.axial, fa.axial),
+                ratio(pa.vertical, fa.vertical),
+                ratio(pm.radial, fm.radial),
+                ratio(pm.axial, fm.axial),
+                ratio(pm.vertical, fm.vertical),
+            );
+        }
         out
     }
 
@@ -308,6 +372,14 @@ impl EvalReport {
                 a.graspable_pct,
                 a.on_border_pct
             );
+            if let Some(c) = &m.within_one_sigma {
+                let _ = writeln!(
+                    out,
+                    "{name}, errors within one reported sigma (machine frame, {} proposals): \
+                     radial {:.1} %, axial {:.1} %, vertical {:.1} %",
+                    c.estimates, c.radial_pct, c.axial_pct, c.vertical_pct
+                );
+            }
             let skips: Vec<String> = m.skips.iter().map(|(k, v)| format!("{k} {v}")).collect();
             let _ = writeln!(
                 out,

@@ -10,8 +10,9 @@
 //!              -> GripOutput { estimates, proposed, skips }
 //! ```
 //!
-//! - [`GripEstimator`] is the plug: the paper's method ([`paper::PaperEstimator`]) now, a second
-//!   (e.g. fused over time) later, side by side on the same [`GripInput`]. `estimate` takes
+//! - [`GripEstimator`] is the plug: the paper's method ([`paper::PaperEstimator`]) and the
+//!   `fused` method ([`fused::FusedEstimator`]: ground rejection, a whole-log cone model fused
+//!   over time, uncertainty), side by side on the same [`GripInput`]. `estimate` takes
 //!   `&mut self` so an estimator may keep state across frames.
 //! - [`GripEstimate`] is what every method reports per instance: the grip point on the surface,
 //!   the grip point on the axis when the method knows it (the paper does not), the unit axis, the
@@ -25,6 +26,9 @@
 //! - [`synthetic`] renders ideal log scenes (cylinders on a ground plane) for tests and the
 //!   benchmark.
 
+pub mod cone_fit;
+pub mod fused;
+pub mod ground;
 pub mod paper;
 pub mod synthetic;
 
@@ -63,11 +67,15 @@ pub enum SkipReason {
     /// Selection: the segmenter's score is below the proposal threshold
     /// ([`SelectionConfig::min_score`]).
     LowScore,
+    /// Instance: its points lie on the ground (a road or ground patch segmented as a log).
+    GroundLike,
+    /// Selection: the method's grasp probability is below its threshold.
+    Uncertain,
 }
 
 impl SkipReason {
     /// Every reason, in declaration order.
-    pub const ALL: [Self; 12] = [
+    pub const ALL: [Self; 14] = [
         Self::BadPose,
         Self::BadDepthImage,
         Self::NoValidDepth,
@@ -80,6 +88,8 @@ impl SkipReason {
         Self::DegenerateShape,
         Self::OutOfRange,
         Self::LowScore,
+        Self::GroundLike,
+        Self::Uncertain,
     ];
 
     /// Stable snake-case name for reports.
@@ -97,6 +107,8 @@ impl SkipReason {
             Self::DegenerateShape => "degenerate_shape",
             Self::OutOfRange => "out_of_range",
             Self::LowScore => "low_score",
+            Self::GroundLike => "ground_like",
+            Self::Uncertain => "uncertain",
         }
     }
 
@@ -219,6 +231,13 @@ pub struct GripEstimate {
     pub centroid_in_world: Point3<f64>,
     /// Extent of the points along the major, middle and minor principal axes (max - min, m).
     pub extent_m: [f64; 3],
+    /// The whole log as the method models it, when it does (the fused method).
+    pub log_model: Option<fused::LogModel>,
+    /// One-sigma uncertainty of the grip point along radial, axial and vertical (m), when the
+    /// method knows it.
+    pub sigma_m: Option<[f64; 3]>,
+    /// Probability that the grapple closes around the log at this estimate, when known.
+    pub grasp_probability: Option<f64>,
 }
 
 /// One method's answer for one frame.
@@ -355,6 +374,9 @@ pub(crate) mod tests {
             centroid_in_camera: p,
             centroid_in_world: p,
             extent_m: [4.0, 0.3, 0.1],
+            log_model: None,
+            sigma_m: None,
+            grasp_probability: None,
         }
     }
 
@@ -417,7 +439,7 @@ pub(crate) mod tests {
             a.iter().collect::<Vec<_>>(),
             vec![(SkipReason::BadPose, 1), (SkipReason::EmptyMask, 2)]
         );
-        assert_eq!(SkipReason::ALL.len(), SkipReason::LowScore as usize + 1);
+        assert_eq!(SkipReason::ALL.len(), SkipReason::Uncertain as usize + 1);
         assert_eq!(SkipReason::TooFewPoints.to_string(), "too_few_points");
     }
 }

@@ -249,6 +249,9 @@ impl GripEstimator for PaperEstimator {
                 centroid_in_camera: geometry.centroid_in_camera,
                 centroid_in_world: world_from_camera * geometry.centroid_in_camera,
                 extent_m: geometry.extent_m,
+                log_model: None,
+                sigma_m: None,
+                grasp_probability: None,
             });
         }
         if tried > 0 && without_depth == tried {

@@ -1,0 +1,840 @@
+//! The `fused` grip method: the paper's cures for its own errors, built as a second method
+//! beside [`super::paper`].
+//!
+//! Per frame:
+//! 1. **Ground**: a robust plane ([`super::ground`]) through points no mask covers, over the whole
+//!    frame and again around each log (a heightfield is only locally flat).
+//! 2. **Mask and depth consistency**: mask points on the ground (within `ground_band_m`) or far
+//!    above it are dropped; a detection with too few points raised above the ground is flat
+//!    (a road or ground patch) and is skipped as [`SkipReason::GroundLike`].
+//! 3. **Fusion over time**: every tracked log's points go, in the world frame (through the
+//!    frame's pose), into the track's voxel map: bounded (`max_voxels_per_log`), each voxel a
+//!    running mean whose weight is capped (so it follows a slowly drifting pose), voxels not seen
+//!    for `max_voxel_age_frames` dropped. A frame whose points do not lie on the track's model
+//!    (the tracker switched logs) restarts the map.
+//! 4. **Whole-log model**: a truncated cone ([`super::cone_fit`]) fitted to the fused points,
+//!    warm-started from the last fit, with the ground contact prior when the log rests on the
+//!    ground. Each end is *seen* once a frame showed it inside the image with background (not
+//!    the log, not an occluder) beyond it; an unseen end is placed at the nominal log length
+//!    (`nominal_length_m`, the assortment length the harvester bucks to) from the seen one.
+//! 5. **Grip point**: on the top surface above the model's centre of gravity (METHOD.md), with its
+//!    one-sigma uncertainty along radial / axial / vertical from the fit's covariance, and the
+//!    probability that the grapple closes around the log given that uncertainty.
+//! 6. **Proposal**: the paper's rule (candidates within the working range, nearest first) among
+//!    estimates whose grasp probability is at least `min_grasp_probability` and whose sigmas are
+//!    within `max_sigma_m`.
+//!
+//! What it does not do yet: bundle grips (several logs at once).
+
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+use std::sync::OnceLock;
+
+use loggrip_common::graspable::{Grapple, WORLD_UP, frustum_centroid_from_small_end_m};
+use nalgebra::{Isometry3, Matrix3, Point3, Unit, Vector3, Vector6};
+
+use super::cone_fit::{
+    ConeFit, ConeFitConfig, ConeFitError, FitPoint, RadiusMeasurement, fit_cone_with,
+};
+use super::ground::{GroundConfig, SplitMix, fit_plane};
+use super::{GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipReason};
+use crate::track::TrackId;
+
+/// The fused method's parameters.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FusedConfig {
+    pub selection: SelectionConfig,
+    pub ground: GroundConfig,
+    pub cone: ConeFitConfig,
+    pub grapple: Grapple,
+    /// Fused map voxel edge (m).
+    pub voxel_m: f64,
+    pub max_voxels_per_log: usize,
+    /// Observations a voxel's mean counts at most (older ones fade: a drifting pose is followed).
+    pub voxel_count_cap: u32,
+    /// Voxels not observed for this many frames are dropped (SLAM drift bound).
+    pub max_voxel_age_frames: u64,
+    /// Mask pixels used per log and frame at most (evenly spread).
+    pub max_points_per_mask: usize,
+    /// Points lower than this above the ground are ground, not log (m).
+    pub ground_band_m: f64,
+    /// Points higher than this above the ground are not on a log (m).
+    pub max_height_m: f64,
+    /// A detection is flat (road, ground) when fewer than this share of its points are at least
+    /// `raised_m` above the ground.
+    pub min_raised_fraction: f64,
+    pub raised_m: f64,
+    /// Median distance (m) of a frame's points from the track's model above which the track is
+    /// taken to have switched logs and its map restarts.
+    pub track_switch_m: f64,
+    /// A track unseen for this many frames is forgotten.
+    pub forget_track_frames: u64,
+    /// The logs' nominal length (m), used to place an end that has not been seen; `None`: never.
+    pub nominal_length_m: Option<f64>,
+    /// How far (m) an observed length may fall short of the nominal one and still count as the
+    /// whole log.
+    pub length_tolerance_m: f64,
+    /// Lowest grasp probability a proposal may have.
+    pub min_grasp_probability: f64,
+    /// Largest one-sigma uncertainty (radial, axial, vertical; m) a proposal may have.
+    pub max_sigma_m: [f64; 3],
+    /// Ground sample grid step (pixels).
+    pub ground_stride_px: u32,
+    /// Frames of evidence a log needs before it may be proposed.
+    pub min_frames_fused: u32,
+    /// Largest angle (rad) between a log's axis and the ground plane (logs lie down).
+    pub max_axis_tilt_rad: f64,
+}
+
+impl Default for FusedConfig {
+    fn default() -> Self {
+        Self {
+            selection: SelectionConfig::default(),
+            ground: GroundConfig::default(),
+            cone: ConeFitConfig::default(),
+            grapple: Grapple::default(),
+            voxel_m: 0.03,
+            max_voxels_per_log: 6000,
+            voxel_count_cap: 20,
+            max_voxel_age_frames: 450,
+            max_points_per_mask: 4000,
+            ground_band_m: 0.03,
+            max_height_m: 1.5,
+            min_raised_fraction: 0.35,
+            raised_m: 0.06,
+            track_switch_m: 0.12,
+            forget_track_frames: 300,
+            nominal_length_m: Some(4.0),
+            length_tolerance_m: 0.2,
+            min_grasp_probability: 0.9,
+            max_sigma_m: [0.05, 0.1, 0.05],
+            ground_stride_px: 8,
+            min_frames_fused: 5,
+            max_axis_tilt_rad: 0.25,
+        }
+    }
+}
+
+/// A log as the fused method models it (world frame).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LogModel {
+    pub small_end: Point3<f64>,
+    pub large_end: Point3<f64>,
+    pub small_radius_m: f64,
+    pub large_radius_m: f64,
+    /// Whether the small and the large end were seen (else placed at the nominal length, or,
+    /// with neither seen, the model spans only what was observed).
+    pub ends_seen: [bool; 2],
+}
+
+/// Uncertainty every estimate has across the log (radial, vertical; m): pose jitter, the voxel
+/// grid and model error for a log resting on the ground (the contact prior holds the axis
+/// height, so vertical is the better known)...
+const SIGMA_FLOOR_M: [f64; 2] = [0.035, 0.015];
+/// ... and for a log resting on other logs or on nothing seen: a one-sided surface fit leaves
+/// radius and axis depth coupled, which the covariance of the fit alone underrates (measured on
+/// the dense pile's second layer, docs/evaluation.md).
+const SIGMA_FLOOR_UNSUPPORTED_M: f64 = 0.08;
+/// Uncertainty of an observed end along the axis (m).
+const SIGMA_END_M: f64 = 0.06;
+/// Spread of real log lengths around the nominal one (m).
+const SIGMA_LENGTH_M: f64 = 0.05;
+/// How far beyond an end (m) the background must be seen.
+const END_PROBE_M: f64 = 0.25;
+
+#[derive(Clone, Copy, Debug, Default)]
+struct Voxel {
+    sum: Vector3<f64>,
+    count: u32,
+    last_frame: u64,
+}
+
+/// A fast hasher for packed voxel keys (splitmix finaliser).
+#[derive(Clone, Copy, Debug, Default)]
+struct VoxelHasher(u64);
+
+impl Hasher for VoxelHasher {
+    fn finish(&self) -> u64 {
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 = (self.0 << 8 | self.0 >> 56) ^ u64::from(b);
+        }
+    }
+
+    fn write_u64(&mut self, n: u64) {
+        self.0 ^= n;
+    }
+}
+
+type VoxelMap = HashMap<u64, Voxel, BuildHasherDefault<VoxelHasher>>;
+
+/// One track's evidence.
+#[derive(Clone, Debug, Default)]
+struct TrackModel {
+    voxels: VoxelMap,
+    last_frame: u64,
+    /// Axis points of ends seen so far (at most 4).
+    seen_ends: Vec<Point3<f64>>,
+    fit: Option<ConeFit>,
+    /// Frames that added points since the map (re)started.
+    frames: u32,
+    /// Radii measured from the silhouette, one per frame, the last [`SILHOUETTES`].
+    silhouette_radii_m: std::collections::VecDeque<f64>,
+}
+
+/// Silhouette radius measurements a track keeps.
+const SILHOUETTES: usize = 40;
+
+impl TrackModel {
+    /// The radius from the silhouettes seen: a high quantile, because an occluded silhouette is
+    /// narrower, never wider, than the log.
+    fn silhouette_radius(&self) -> Option<RadiusMeasurement> {
+        if self.silhouette_radii_m.len() < 3 {
+            return None;
+        }
+        let mut r: Vec<f64> = self.silhouette_radii_m.iter().copied().collect();
+        r.sort_by(f64::total_cmp);
+        let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
+        Some(RadiusMeasurement {
+            radius_m: r[at],
+            sigma_m: 0.015,
+        })
+    }
+}
+
+/// Half the width of `points` across `axis` and the line of sight, measured over the middle of
+/// the log (2nd to 98th percentile, so stray pixels do not widen it): the silhouette radius.
+fn silhouette_radius_m(
+    points: &[Point3<f64>],
+    fit: &ConeFit,
+    camera_in_world: &Point3<f64>,
+) -> Option<f64> {
+    let axis = fit.axis.into_inner();
+    let mid = 0.5 * (fit.s_range_m[0] + fit.s_range_m[1]);
+    let sight = fit.axis_point(mid) - camera_in_world;
+    let across = axis.cross(&sight).try_normalize(1e-9)?;
+    let mut side: Vec<f64> = points
+        .iter()
+        .filter(|p| (fit.s_of(p) - mid).abs() < 1.0)
+        .map(|p| (p - fit.point_on_axis).dot(&across))
+        .collect();
+    if side.len() < 50 {
+        return None;
+    }
+    side.sort_by(f64::total_cmp);
+    let pick = |q: f64| side[((side.len() - 1) as f64 * q).round() as usize];
+    let r = 0.5 * (pick(0.98) - pick(0.02));
+    (r > 0.02 && r < 0.8).then_some(r)
+}
+
+impl TrackModel {
+    fn reset(&mut self) {
+        self.voxels.clear();
+        self.seen_ends.clear();
+        self.fit = None;
+        self.frames = 0;
+        self.silhouette_radii_m.clear();
+    }
+
+    fn add(&mut self, points: &[Point3<f64>], frame: u64, config: &FusedConfig) {
+        let inv = 1.0 / config.voxel_m;
+        let cap = config.voxel_count_cap.max(1);
+        for p in points {
+            let key = voxel_key(p, inv);
+            let voxel = self.voxels.entry(key).or_default();
+            if voxel.count >= cap {
+                voxel.sum *= f64::from(cap - 1) / f64::from(voxel.count);
+                voxel.count = cap - 1;
+            }
+            voxel.sum += p.coords;
+            voxel.count += 1;
+            voxel.last_frame = frame;
+        }
+        self.last_frame = frame;
+        self.frames += 1;
+        let too_old = |v: &Voxel| frame.saturating_sub(v.last_frame) > config.max_voxel_age_frames;
+        if frame % 30 == 0 || self.voxels.len() > config.max_voxels_per_log {
+            self.voxels.retain(|_, v| !too_old(v));
+        }
+        if self.voxels.len() > config.max_voxels_per_log {
+            // Keep the most recently seen.
+            let mut ages: Vec<u64> = self.voxels.values().map(|v| v.last_frame).collect();
+            let drop = ages.len() - config.max_voxels_per_log;
+            let (_, cut, _) = ages.select_nth_unstable(drop);
+            let cut = *cut;
+            self.voxels.retain(|_, v| v.last_frame >= cut);
+        }
+    }
+
+    /// The voxel means as fit points, at most `max` (evenly spread).
+    fn fit_points(&self, max: usize) -> Vec<FitPoint> {
+        let step = self.voxels.len().div_ceil(max.max(1)).max(1);
+        let mut keys: Vec<(&u64, &Voxel)> = self.voxels.iter().collect();
+        // A stable order, so the subsample does not depend on the hash map's layout.
+        keys.sort_unstable_by_key(|(k, _)| **k);
+        keys.iter()
+            .step_by(step)
+            .map(|(_, v)| FitPoint {
+                point: Point3::from(v.sum / f64::from(v.count)),
+                weight: f64::from(v.count),
+            })
+            .collect()
+    }
+}
+
+fn voxel_key(p: &Point3<f64>, inv_voxel: f64) -> u64 {
+    let q = |v: f64| ((v * inv_voxel).floor() as i64 & 0x1F_FFFF) as u64;
+    q(p.x) << 42 | q(p.y) << 21 | q(p.z)
+}
+
+/// The `fused` estimator (see the module docs).
+#[derive(Debug, Default)]
+pub struct FusedEstimator {
+    config: FusedConfig,
+    tracks: HashMap<TrackId, TrackModel>,
+    points: Vec<Point3<f64>>,
+    covered: Vec<bool>,
+}
+
+impl FusedEstimator {
+    pub fn new(config: FusedConfig) -> Self {
+        Self {
+            config,
+            ..Self::default()
+        }
+    }
+
+    pub fn config(&self) -> &FusedConfig {
+        &self.config
+    }
+
+    /// Logs the estimator keeps evidence for.
+    pub fn tracked_logs(&self) -> usize {
+        self.tracks.len()
+    }
+
+    /// Voxels of the fused map of `track`.
+    pub fn fused_voxels(&self, track: TrackId) -> usize {
+        self.tracks.get(&track).map_or(0, |t| t.voxels.len())
+    }
+}
+
+/// Ground samples: world points of pixels no mask covers, on a grid.
+struct GroundSamples {
+    uv: Vec<(u32, u32)>,
+    points: Vec<Point3<f64>>,
+}
+
+impl GroundSamples {
+    fn within(&self, bbox: [u32; 4], margin: u32) -> Vec<Point3<f64>> {
+        let (u0, v0) = (
+            bbox[0].saturating_sub(margin),
+            bbox[1].saturating_sub(margin),
+        );
+        let (u1, v1) = (bbox[2] + margin, bbox[3] + margin);
+        self.uv
+            .iter()
+            .zip(&self.points)
+            .filter(|((u, v), _)| (u0..=u1).contains(u) && (v0..=v1).contains(v))
+            .map(|(_, p)| *p)
+            .collect()
+    }
+}
+
+impl GripEstimator for FusedEstimator {
+    fn name(&self) -> &'static str {
+        "fused"
+    }
+
+    #[allow(clippy::too_many_lines)]
+    fn estimate(&mut self, input: &GripInput<'_>) -> GripOutput {
+        let mut out = GripOutput::default();
+        let config = self.config;
+        let frame = input.frame;
+        let pose = &frame.world_from_camera;
+        let k = frame.intrinsics;
+        let (w, h) = (k.width, k.height);
+        let frame_index = frame.index;
+
+        // 1. Ground samples outside every mask.
+        self.covered.clear();
+        self.covered.resize(k.pixel_count(), false);
+        for instance in input.instances {
+            for &p in &instance.pixels {
+                if let Some(c) = self.covered.get_mut(p as usize) {
+                    *c = true;
+                }
+            }
+        }
+        let stride = config.ground_stride_px.max(1);
+        let mut samples = GroundSamples {
+            uv: Vec::new(),
+            points: Vec::new(),
+        };
+        for v in (stride / 2..h).step_by(stride as usize) {
+            for u in (stride / 2..w).step_by(stride as usize) {
+                if self.covered[(v * w + u) as usize] {
+                    continue;
+                }
+                if let Some(p) = input.cloud.point_at(u, v) {
+                    samples.uv.push((u, v));
+                    samples.points.push(pose * p);
+                }
+            }
+        }
+        let seed = frame_index.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let global = fit_plane(&samples.points, &config.ground, seed);
+        let camera_in_world = Point3::from(pose.translation.vector);
+
+        let (mut tried, mut without_depth) = (0_usize, 0_usize);
+        // Estimates of logs with too little evidence yet (never proposed).
+        let mut unseasoned: Vec<usize> = Vec::new();
+        for (index, instance) in input.instances.iter().enumerate() {
+            let Some(track) = input.track_of(index) else {
+                out.skips.add(SkipReason::NotTracked);
+                continue;
+            };
+            let candidate = track.is_candidate();
+            if !candidate {
+                out.skips.add(SkipReason::NotTrackedInPreviousFrame);
+            }
+            tried += 1;
+            if instance.pixels.is_empty() {
+                out.skips.add(SkipReason::EmptyMask);
+                continue;
+            }
+            // 2. Points under the mask (evenly thinned), world frame, on / off the ground.
+            let step = instance
+                .pixels
+                .len()
+                .div_ceil(config.max_points_per_mask.max(1));
+            let pixels: Vec<u32> = instance.pixels.iter().step_by(step).copied().collect();
+            let skips = input.cloud.collect_under_mask(&pixels, &mut self.points);
+            if skips.outside_image > 0 {
+                out.skips.add(SkipReason::MaskOutsideImage);
+                continue;
+            }
+            if self.points.is_empty() {
+                without_depth += 1;
+                out.skips.add(SkipReason::NoDepthUnderMask);
+                continue;
+            }
+            let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
+                .max(instance.bbox_px[3] - instance.bbox_px[1])
+                / 3)
+            .max(40);
+            let local = samples.within(instance.bbox_px, margin);
+            let ground = fit_plane(&local, &config.ground, seed ^ index as u64).or(global);
+            let world: Vec<Point3<f64>> = self.points.iter().map(|p| pose * p).collect();
+            let kept: Vec<Point3<f64>> = match &ground {
+                Some(plane) => {
+                    let raised = world
+                        .iter()
+                        .filter(|p| plane.height_m(p) > config.raised_m)
+                        .count();
+                    if (raised as f64) < config.min_raised_fraction * world.len() as f64 {
+                        out.skips.add(SkipReason::GroundLike);
+                        continue;
+                    }
+                    world
+                        .into_iter()
+                        .filter(|p| {
+                            let z = plane.height_m(p);
+                            z > config.ground_band_m && z < config.max_height_m
+                        })
+                        .collect()
+                }
+                None => world,
+            };
+            if kept.len() < config.cone.min_points {
+                out.skips.add(SkipReason::TooFewPoints);
+                continue;
+            }
+
+            // 3. Fusion.
+            let model = self.tracks.entry(track.track_id).or_default();
+            if track.new_track {
+                model.reset();
+            }
+            if let Some(fit) = &model.fit {
+                let mut residuals: Vec<f64> = kept
+                    .iter()
+                    .step_by(kept.len().div_ceil(400).max(1))
+                    .map(|p| fit.residual_m(p).abs())
+                    .collect();
+                let mid = residuals.len() / 2;
+                let (_, median, _) = residuals.select_nth_unstable_by(mid, f64::total_cmp);
+                if *median > config.track_switch_m {
+                    model.reset();
+                }
+            }
+            model.add(&kept, frame_index, &config);
+            if let Some(fit) = &model.fit
+                && let Some(r) = silhouette_radius_m(&kept, fit, &camera_in_world)
+            {
+                if model.silhouette_radii_m.len() == SILHOUETTES {
+                    model.silhouette_radii_m.pop_front();
+                }
+                model.silhouette_radii_m.push_back(r);
+            }
+            if !candidate {
+                continue;
+            }
+
+            // 4. Whole-log model.
+            let fit_points = model.fit_points(1500);
+            let centroid = fit_points
+                .iter()
+                .fold(Vector3::zeros(), |acc, p| acc + p.point.coords)
+                / fit_points.len().max(1) as f64;
+            let towards = centroid - camera_in_world.coords;
+            let fit = match fit_cone_with(
+                &fit_points,
+                model.fit.as_ref(),
+                &towards,
+                ground.as_ref(),
+                model.silhouette_radius(),
+                &config.cone,
+            ) {
+                Ok(fit) => fit,
+                Err(err) => {
+                    model.fit = None;
+                    out.skips.add(match err {
+                        ConeFitError::TooFewPoints { .. } => SkipReason::TooFewPoints,
+                        ConeFitError::Degenerate | ConeFitError::Diverged => {
+                            SkipReason::DegenerateShape
+                        }
+                    });
+                    continue;
+                }
+            };
+            model.fit = Some(fit);
+            // A standing or steep "log" is a misfit (logs lie on the ground or on logs).
+            let up = ground.map_or(WORLD_UP, |g| g.normal);
+            if fit.axis.dot(&up).abs() > config.max_axis_tilt_rad.sin() {
+                out.skips.add(SkipReason::DegenerateShape);
+                continue;
+            }
+            let seasoned = model.frames >= config.min_frames_fused;
+            observe_ends(model, &fit, &kept, input, pose);
+            let Some(whole) = whole_log(&fit, &model.seen_ends, &config) else {
+                out.skips.add(SkipReason::DegenerateShape);
+                continue;
+            };
+
+            // 5. Grip point and its uncertainty.
+            let Some(grip) = grip_of(&whole, &fit, &config) else {
+                out.skips.add(SkipReason::DegenerateShape);
+                continue;
+            };
+            let camera_from_world = pose.inverse();
+            let grip_in_camera = camera_from_world * grip.point;
+            let mut axis_in_camera = camera_from_world.rotation * fit.axis.into_inner();
+            if axis_in_camera.x < 0.0 || (axis_in_camera.x == 0.0 && axis_in_camera.z < 0.0) {
+                axis_in_camera = -axis_in_camera;
+            }
+            let axis_in_camera = Unit::new_normalize(axis_in_camera);
+            let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
+            out.estimates.push(GripEstimate {
+                instance: index,
+                track_id: Some(track.track_id),
+                candidate,
+                score: instance.score,
+                grip_point_in_camera: grip_in_camera,
+                grip_point_in_world: grip.point,
+                axis_point_in_world: Some(grip.axis_point),
+                axis_in_camera,
+                axis_in_world: pose.rotation * axis_in_camera,
+                range_m: grip_in_camera.coords.norm(),
+                point_count: fit_points.len(),
+                centroid_in_camera: camera_from_world * Point3::from(centroid),
+                centroid_in_world: Point3::from(centroid),
+                extent_m: [
+                    (whole.large_end - whole.small_end).norm(),
+                    2.0 * mean_radius,
+                    2.0 * mean_radius,
+                ],
+                log_model: Some(whole),
+                sigma_m: Some(grip.sigma_m),
+                grasp_probability: Some(grip.probability),
+            });
+            if !seasoned {
+                unseasoned.push(out.estimates.len() - 1);
+            }
+        }
+        if tried > 0 && without_depth == tried {
+            out.skips.add(SkipReason::NoValidDepth);
+        }
+        self.tracks
+            .retain(|_, t| frame_index.saturating_sub(t.last_frame) <= config.forget_track_frames);
+
+        // 6. Proposal among the certain enough.
+        let proposable: Vec<GripEstimate> = out
+            .estimates
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let certain = !unseasoned.contains(&i)
+                    && e.grasp_probability
+                        .is_some_and(|p| p >= config.min_grasp_probability)
+                    && e.sigma_m.is_some_and(|s| {
+                        s.iter().zip(config.max_sigma_m).all(|(s, max)| *s <= max)
+                    });
+                if e.candidate && !certain && config.selection.in_range(e.range_m) {
+                    out.skips.add(SkipReason::Uncertain);
+                }
+                GripEstimate {
+                    candidate: e.candidate && certain,
+                    ..e.clone()
+                }
+            })
+            .collect();
+        out.proposed = super::select_proposal(&proposable, &config.selection, &mut out.skips);
+        out
+    }
+}
+
+/// Records the ends of `fit` that this frame shows: inside the image, reached by this frame's
+/// points, with background (farther than the log) just beyond.
+fn observe_ends(
+    model: &mut TrackModel,
+    fit: &ConeFit,
+    frame_points: &[Point3<f64>],
+    input: &GripInput<'_>,
+    world_from_camera: &Isometry3<f64>,
+) {
+    let k = &input.frame.intrinsics;
+    let camera_from_world = world_from_camera.inverse();
+    let axis = fit.axis.into_inner();
+    let Some(up) = up_perpendicular(&axis) else {
+        return;
+    };
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for p in frame_points {
+        let s = fit.s_of(p);
+        lo = lo.min(s);
+        hi = hi.max(s);
+    }
+    let margin_px = 10.0;
+    let inside = |(u, v): (f64, f64)| {
+        u >= margin_px
+            && v >= margin_px
+            && u < f64::from(k.width) - margin_px
+            && v < f64::from(k.height) - margin_px
+    };
+    for (end, outward, reached) in [
+        (fit.s_range_m[0], -1.0, lo <= fit.s_range_m[0] + 0.1),
+        (fit.s_range_m[1], 1.0, hi >= fit.s_range_m[1] - 0.1),
+    ] {
+        if !reached {
+            continue;
+        }
+        let top = fit.axis_point(end) + up * fit.radius_at_m(end);
+        let probe = fit.axis_point(end + outward * END_PROBE_M) + up * fit.radius_at_m(end);
+        let (top_c, probe_c) = (camera_from_world * top, camera_from_world * probe);
+        let (Some(top_px), Some(probe_px)) = (k.project(&top_c), k.project(&probe_c)) else {
+            continue;
+        };
+        if !(inside(top_px) && inside(probe_px)) {
+            continue;
+        }
+        let (u, v) = (probe_px.0.round() as u32, probe_px.1.round() as u32);
+        let background = match input.cloud.point_at(u, v) {
+            Some(p) => p.z > probe_c.z + 0.15,
+            // No depth beyond the end: sky, or a stereo hole; not evidence either way.
+            None => false,
+        };
+        if !background {
+            continue;
+        }
+        let seen = fit.axis_point(end);
+        if let Some(near) = model
+            .seen_ends
+            .iter_mut()
+            .find(|e| (fit.s_of(e) - end).abs() < 0.3)
+        {
+            *near = seen;
+        } else if model.seen_ends.len() < 4 {
+            model.seen_ends.push(seen);
+        }
+    }
+    // An end the model has grown past was an occlusion, not an end.
+    let [s0, s1] = fit.s_range_m;
+    model.seen_ends.retain(|e| {
+        let s = fit.s_of(e);
+        s > s0 - 0.15 && s < s1 + 0.15
+    });
+}
+
+/// The whole log from the fit and the ends seen.
+fn whole_log(fit: &ConeFit, seen_ends: &[Point3<f64>], config: &FusedConfig) -> Option<LogModel> {
+    let [s_lo, s_hi] = fit.s_range_m;
+    let seen = |s: f64| seen_ends.iter().any(|e| (fit.s_of(e) - s).abs() < 0.15);
+    let (lo_seen, hi_seen) = (seen(s_lo), seen(s_hi));
+    let observed = s_hi - s_lo;
+    let (a, b, ends) = match config.nominal_length_m {
+        Some(length) if observed < length - config.length_tolerance_m => match (lo_seen, hi_seen) {
+            (true, false) => (s_lo, s_lo + length, [true, false]),
+            (false, true) => (s_hi - length, s_hi, [false, true]),
+            _ => (s_lo, s_hi, [lo_seen, hi_seen]),
+        },
+        // The whole nominal length was observed: both ends are where the points end.
+        Some(_) => (s_lo, s_hi, [true, true]),
+        None => (s_lo, s_hi, [lo_seen, hi_seen]),
+    };
+    let (ra, rb) = (fit.radius_at_m(a), fit.radius_at_m(b));
+    if !(ra > 0.0 && rb > 0.0 && b > a) {
+        return None;
+    }
+    // ends_seen is [small, large].
+    let (small, large, small_r, large_r, ends_seen) = if ra <= rb {
+        (a, b, ra, rb, ends)
+    } else {
+        (b, a, rb, ra, [ends[1], ends[0]])
+    };
+    Some(LogModel {
+        small_end: fit.axis_point(small),
+        large_end: fit.axis_point(large),
+        small_radius_m: small_r,
+        large_radius_m: large_r,
+        ends_seen,
+    })
+}
+
+struct Grip {
+    point: Point3<f64>,
+    axis_point: Point3<f64>,
+    /// Radial, axial, vertical (m).
+    sigma_m: [f64; 3],
+    probability: f64,
+}
+
+/// World up made perpendicular to `axis` (unit); `None` for a vertical axis.
+fn up_perpendicular(axis: &Vector3<f64>) -> Option<Vector3<f64>> {
+    (WORLD_UP - axis * WORLD_UP.dot(axis)).try_normalize(1e-6)
+}
+
+/// The grip on the top surface above the centre of gravity, its uncertainty and probability.
+fn grip_of(whole: &LogModel, fit: &ConeFit, config: &FusedConfig) -> Option<Grip> {
+    let along = whole.large_end - whole.small_end;
+    let length = along.norm();
+    let from_small =
+        frustum_centroid_from_small_end_m(length, whole.small_radius_m, whole.large_radius_m);
+    let s_small = fit.s_of(&whole.small_end);
+    let direction = along / length;
+    let sign = direction.dot(&fit.axis).signum();
+    let s_cog = s_small + sign * from_small;
+    // The grip point as a function of the fit's parameters, for the uncertainty.
+    let grip_at = |delta: &Vector6<f64>| -> Option<Point3<f64>> {
+        let (c, d, r0, k) = fit.perturbed(delta);
+        let up = up_perpendicular(&d)?;
+        Some(c + d * s_cog + up * (r0 + k * s_cog))
+    };
+    let point = grip_at(&Vector6::zeros())?;
+    let axis_point = fit.axis_point(s_cog);
+    let mut jacobian = nalgebra::Matrix3x6::zeros();
+    for j in 0..6 {
+        let step = if j == 5 { 1e-4 } else { 1e-5 };
+        let mut delta = Vector6::zeros();
+        delta[j] = step;
+        let plus = grip_at(&delta)?;
+        delta[j] = -step;
+        let minus = grip_at(&delta)?;
+        jacobian.set_column(j, &((plus - minus) / (2.0 * step)));
+    }
+    let cov: Matrix3<f64> = jacobian * fit.covariance * jacobian.transpose();
+    let axial = fit.axis.into_inner();
+    let radial = WORLD_UP.cross(&axial).try_normalize(1e-6)?;
+    let vertical = axial.cross(&radial);
+    let var = |v: &Vector3<f64>| (v.transpose() * cov * v)[(0, 0)].max(0.0);
+    let end_sigma = match whole.ends_seen {
+        [true, true] => SIGMA_END_M / 2.0_f64.sqrt(),
+        [true, false] | [false, true] => {
+            (SIGMA_END_M * SIGMA_END_M + SIGMA_LENGTH_M * SIGMA_LENGTH_M).sqrt() / 2.0
+        }
+        // Neither end: the centre of gravity is somewhere in the unseen part.
+        [false, false] => {
+            let missing = config
+                .nominal_length_m
+                .map_or(1.0, |l| (l - length).max(0.2));
+            missing / 12.0_f64.sqrt()
+        }
+    };
+    let [floor_r, floor_v] = if fit.ground_contact {
+        SIGMA_FLOOR_M
+    } else {
+        [SIGMA_FLOOR_UNSUPPORTED_M; 2]
+    };
+    let sigma_m = [
+        (var(&radial) + floor_r * floor_r).sqrt(),
+        (var(&axial) + end_sigma * end_sigma).sqrt(),
+        (var(&vertical) + floor_v * floor_v).sqrt(),
+    ];
+    // Axis direction uncertainty: the tilt parameters (a1, a2) projected on radial / vertical.
+    let [e1, e2] = fit.basis;
+    let tilt_cov = fit.covariance.fixed_view::<2, 2>(2, 2).into_owned();
+    let tilt_var = |v: &Vector3<f64>| {
+        let p = nalgebra::Vector2::new(e1.dot(v), e2.dot(v));
+        (p.transpose() * tilt_cov * p)[(0, 0)].max(0.0)
+    };
+    let (sigma_yaw, sigma_roll) = (tilt_var(&radial).sqrt(), tilt_var(&vertical).sqrt());
+    let radius = fit.radius_at_m(s_cog);
+    let probability = grasp_probability(
+        &config.grapple,
+        radius,
+        [sigma_m[0], sigma_m[2], sigma_roll, sigma_yaw],
+    );
+    Some(Grip {
+        point,
+        axis_point,
+        sigma_m,
+        probability,
+    })
+}
+
+/// Fixed standard-normal samples (4 per row) for the grasp probability.
+fn normal_samples() -> &'static [[f64; 4]] {
+    static SAMPLES: OnceLock<Vec<[f64; 4]>> = OnceLock::new();
+    SAMPLES.get_or_init(|| {
+        let mut rng = SplitMix(0x5EED_6A5B);
+        let mut unit = || ((rng.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+        (0..128)
+            .map(|_| {
+                let mut row = [0.0; 4];
+                for pair in row.chunks_mut(2) {
+                    let (a, b) = (unit(), unit());
+                    let r = (-2.0 * a.ln()).sqrt();
+                    let t = std::f64::consts::TAU * b;
+                    pair[0] = r * t.cos();
+                    pair[1] = r * t.sin();
+                }
+                row
+            })
+            .collect()
+    })
+}
+
+/// Probability that the grapple placed at the estimate holds the log: the share of samples of
+/// the log centre (radial, vertical) and axis (roll, yaw) errors, drawn from `sigmas`, for which
+/// the centre is in the graspable range (`P_in`, METHOD.md).
+pub fn grasp_probability(grapple: &Grapple, radius_m: f64, sigmas: [f64; 4]) -> f64 {
+    let samples = normal_samples();
+    let hits = samples
+        .iter()
+        .filter(|n| {
+            let x = sigmas[0] * n[0];
+            let y = -radius_m + sigmas[1] * n[1];
+            grapple
+                .conditions(x, y, sigmas[2] * n[2], sigmas[3] * n[3])
+                .all()
+        })
+        .count();
+    hits as f64 / samples.len() as f64
+}
