@@ -300,24 +300,23 @@ fn detections(
 /// instead; this is what the operator sees before a grip.
 fn self_verdict(grapple: &Grapple, estimate: &GripEstimate) -> GraspVerdict {
     let axis: Vector3<f64> = estimate.axis_in_world.into_inner();
-    let log = match &estimate.log_model {
+    let log = if let Some(model) = &estimate.log_model {
         // The method's own model of the whole log.
-        Some(model) => Frustum {
+        Frustum {
             small_end: model.small_end,
             large_end: model.large_end,
             small_radius_m: model.small_radius_m,
             large_radius_m: model.large_radius_m,
-        },
+        }
+    } else {
         // The paper's: a cylinder around the visible points.
-        None => {
-            let half_length_m = (estimate.extent_m[0] / 2.0).max(0.05);
-            let radius_m = (estimate.extent_m[1] / 2.0).clamp(0.03, 0.5);
-            Frustum {
-                small_end: estimate.centroid_in_world - axis * half_length_m,
-                large_end: estimate.centroid_in_world + axis * half_length_m,
-                small_radius_m: radius_m,
-                large_radius_m: radius_m,
-            }
+        let half_length_m = (estimate.extent_m[0] / 2.0).max(0.05);
+        let radius_m = (estimate.extent_m[1] / 2.0).clamp(0.03, 0.5);
+        Frustum {
+            small_end: estimate.centroid_in_world - axis * half_length_m,
+            large_end: estimate.centroid_in_world + axis * half_length_m,
+            small_radius_m: radius_m,
+            large_radius_m: radius_m,
         }
     };
     let probability = estimate.grasp_probability.map(|p| p as f32);

@@ -212,6 +212,8 @@ pub fn paper_numbers(source_label: &str) -> Option<PaperNumbers> {
 impl EvalReport {
     /// The tables as text: one column per method, the paper's field numbers beside them when the
     /// source is one of the three built-in experiments.
+    // One row per figure, in the order printed.
+    #[allow(clippy::too_many_lines)]
     pub fn to_table(&self) -> String {
         let paper = paper_numbers(&self.source);
         let names: Vec<&String> = self.methods.keys().collect();

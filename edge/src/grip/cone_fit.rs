@@ -38,7 +38,8 @@ pub struct ConeFitConfig {
     /// Radius prior (mean, sigma; m): weak, it only steers a one-sided view.
     pub radius_prior_m: f64,
     pub radius_prior_sigma_m: f64,
-    /// Taper prior sigma (radius change per metre of axis, around 0).
+    /// Taper prior: mean and sigma (radius change per metre of axis).
+    pub taper_prior: f64,
     pub taper_prior_sigma: f64,
     /// Contact prior: sigma (m) of `height(axis) - radius` at both ends of a log on the ground.
     pub ground_contact_sigma_m: f64,
@@ -57,6 +58,7 @@ impl Default for ConeFitConfig {
             min_points: 30,
             radius_prior_m: 0.14,
             radius_prior_sigma_m: 0.08,
+            taper_prior: 0.0,
             taper_prior_sigma: 0.01,
             ground_contact_sigma_m: 0.02,
             ground_contact_max_gap_m: 0.1,
@@ -180,6 +182,8 @@ pub fn fit_cone_from(
 pub struct RadiusMeasurement {
     pub radius_m: f64,
     pub sigma_m: f64,
+    /// A measured taper (radius change per metre along the axis) and its sigma, if any.
+    pub taper: Option<(f64, f64)>,
 }
 
 /// [`fit_cone_from`] with a measured radius.
@@ -198,6 +202,13 @@ pub fn fit_cone_with(
     {
         config.radius_prior_m = m.radius_m;
         config.radius_prior_sigma_m = m.sigma_m;
+        if let Some((taper, sigma)) = m.taper
+            && taper.is_finite()
+            && sigma > 0.0
+        {
+            config.taper_prior = taper;
+            config.taper_prior_sigma = sigma;
+        }
     }
     let config = &config;
     let usable: Vec<FitPoint> = points
@@ -243,7 +254,7 @@ pub fn fit_cone_with(
     let eigen = nalgebra::SymmetricEigen::try_new(cov / total_w, 1e-12, 100)
         .ok_or(ConeFitError::Degenerate)?;
     let major = eigen.eigenvalues.imax();
-    if !(eigen.eigenvalues[major] > 1e-6) {
+    if eigen.eigenvalues[major].is_nan() || eigen.eigenvalues[major] <= 1e-6 {
         return Err(ConeFitError::Degenerate);
     }
     let d0 = eigen.eigenvectors.column(major).into_owned().normalize();
@@ -282,6 +293,8 @@ struct State {
     k: f64,
 }
 
+// One Gauss-Newton loop: residuals, weights, normal equations and priors share its state.
+#[allow(clippy::too_many_lines)]
 fn iterate(
     points: &[FitPoint],
     mut state: State,
@@ -362,7 +375,7 @@ fn iterate(
         );
         prior(
             Vector6::new(0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
-            state.k,
+            state.k - config.taper_prior,
             config.taper_prior_sigma,
         );
         if let Some(plane) = ground

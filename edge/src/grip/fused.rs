@@ -95,7 +95,7 @@ impl Default for FusedConfig {
             cone: ConeFitConfig::default(),
             grapple: Grapple::default(),
             voxel_m: 0.03,
-            max_voxels_per_log: 6000,
+            max_voxels_per_log: 20_000,
             voxel_count_cap: 20,
             max_voxel_age_frames: 450,
             max_points_per_mask: 4000,
@@ -164,7 +164,7 @@ impl Hasher for VoxelHasher {
 
     fn write(&mut self, bytes: &[u8]) {
         for &b in bytes {
-            self.0 = (self.0 << 8 | self.0 >> 56) ^ u64::from(b);
+            self.0 = self.0.rotate_left(8) ^ u64::from(b);
         }
     }
 
@@ -187,6 +187,8 @@ struct TrackModel {
     frames: u32,
     /// Radii measured from the silhouette, one per frame, the last [`SILHOUETTES`].
     silhouette_radii_m: std::collections::VecDeque<f64>,
+    /// Tapers measured from the silhouette (the two halves' radii), likewise.
+    silhouette_tapers: std::collections::VecDeque<f64>,
 }
 
 /// Silhouette radius measurements a track keeps.
@@ -202,9 +204,15 @@ impl TrackModel {
         let mut r: Vec<f64> = self.silhouette_radii_m.iter().copied().collect();
         r.sort_by(f64::total_cmp);
         let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
+        let taper = (self.silhouette_tapers.len() >= 3).then(|| {
+            let mut t: Vec<f64> = self.silhouette_tapers.iter().copied().collect();
+            t.sort_by(f64::total_cmp);
+            (t[t.len() / 2], 0.004)
+        });
         Some(RadiusMeasurement {
             radius_m: r[at],
             sigma_m: 0.015,
+            taper,
         })
     }
 }
@@ -215,14 +223,15 @@ fn silhouette_radius_m(
     points: &[Point3<f64>],
     fit: &ConeFit,
     camera_in_world: &Point3<f64>,
+    s_window: (f64, f64),
 ) -> Option<f64> {
     let axis = fit.axis.into_inner();
-    let mid = 0.5 * (fit.s_range_m[0] + fit.s_range_m[1]);
+    let mid = 0.5 * (s_window.0 + s_window.1);
     let sight = fit.axis_point(mid) - camera_in_world;
     let across = axis.cross(&sight).try_normalize(1e-9)?;
     let mut side: Vec<f64> = points
         .iter()
-        .filter(|p| (fit.s_of(p) - mid).abs() < 1.0)
+        .filter(|p| (s_window.0..s_window.1).contains(&fit.s_of(p)))
         .map(|p| (p - fit.point_on_axis).dot(&across))
         .collect();
     if side.len() < 50 {
@@ -241,6 +250,7 @@ impl TrackModel {
         self.fit = None;
         self.frames = 0;
         self.silhouette_radii_m.clear();
+        self.silhouette_tapers.clear();
     }
 
     fn add(&mut self, points: &[Point3<f64>], frame: u64, config: &FusedConfig) {
@@ -260,26 +270,51 @@ impl TrackModel {
         self.last_frame = frame;
         self.frames += 1;
         let too_old = |v: &Voxel| frame.saturating_sub(v.last_frame) > config.max_voxel_age_frames;
-        if frame % 30 == 0 || self.voxels.len() > config.max_voxels_per_log {
+        if frame.is_multiple_of(30) || self.voxels.len() > config.max_voxels_per_log {
             self.voxels.retain(|_, v| !too_old(v));
         }
         if self.voxels.len() > config.max_voxels_per_log {
-            // Keep the most recently seen.
-            let mut ages: Vec<u64> = self.voxels.values().map(|v| v.last_frame).collect();
-            let drop = ages.len() - config.max_voxels_per_log;
-            let (_, cut, _) = ages.select_nth_unstable(drop);
-            let cut = *cut;
-            self.voxels.retain(|_, v| v.last_frame >= cut);
+            // Keep the most recently seen, then the most observed (ties: by key, so the result
+            // does not depend on the hash map's order).
+            let mut order: Vec<(u64, u32, u64)> = self
+                .voxels
+                .iter()
+                .map(|(k, v)| (v.last_frame, v.count, *k))
+                .collect();
+            order.sort_unstable_by(|a, b| b.cmp(a));
+            for (_, _, key) in &order[config.max_voxels_per_log..] {
+                self.voxels.remove(key);
+            }
         }
+    }
+
+    /// The extent of the voxels on `fit`'s surface along its axis (0.5 and 99.5 percentiles of
+    /// those observed twice or more).
+    fn extent_along(&self, fit: &ConeFit) -> Option<[f64; 2]> {
+        let limit = 3.0 * fit.residual_sigma_m.max(0.01);
+        let mut s: Vec<f64> = self
+            .voxels
+            .values()
+            .filter(|v| v.count >= 2)
+            .map(|v| Point3::from(v.sum / f64::from(v.count)))
+            .filter(|p| fit.residual_m(p).abs() < limit)
+            .map(|p| fit.s_of(&p))
+            .collect();
+        if s.len() < 20 {
+            return None;
+        }
+        s.sort_by(f64::total_cmp);
+        let pick = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
+        Some([pick(0.005), pick(0.995)])
     }
 
     /// The voxel means as fit points, at most `max` (evenly spread).
     fn fit_points(&self, max: usize) -> Vec<FitPoint> {
         let step = self.voxels.len().div_ceil(max.max(1)).max(1);
-        let mut keys: Vec<(&u64, &Voxel)> = self.voxels.iter().collect();
-        // A stable order, so the subsample does not depend on the hash map's layout.
-        keys.sort_unstable_by_key(|(k, _)| **k);
-        keys.iter()
+        // The hasher has no random state, so the map's order (and this subsample) is the same
+        // on every run with the same input.
+        self.voxels
+            .iter()
             .step_by(step)
             .map(|(_, v)| FitPoint {
                 point: Point3::from(v.sum / f64::from(v.count)),
@@ -476,13 +511,30 @@ impl GripEstimator for FusedEstimator {
                 }
             }
             model.add(&kept, frame_index, &config);
-            if let Some(fit) = &model.fit
-                && let Some(r) = silhouette_radius_m(&kept, fit, &camera_in_world)
-            {
-                if model.silhouette_radii_m.len() == SILHOUETTES {
-                    model.silhouette_radii_m.pop_front();
+            if let Some(fit) = &model.fit {
+                let [s0, s1] = fit.s_range_m;
+                let mid = 0.5 * (s0 + s1);
+                if let Some(r) =
+                    silhouette_radius_m(&kept, fit, &camera_in_world, (mid - 1.0, mid + 1.0))
+                {
+                    if model.silhouette_radii_m.len() == SILHOUETTES {
+                        model.silhouette_radii_m.pop_front();
+                    }
+                    model.silhouette_radii_m.push_back(r);
                 }
-                model.silhouette_radii_m.push_back(r);
+                // The taper from the two halves (each 1.25 m, their centres 1.75 m apart).
+                let lower =
+                    silhouette_radius_m(&kept, fit, &camera_in_world, (mid - 1.5, mid - 0.25));
+                let upper =
+                    silhouette_radius_m(&kept, fit, &camera_in_world, (mid + 0.25, mid + 1.5));
+                if let (Some(a), Some(b)) = (lower, upper)
+                    && s1 - s0 > 3.0
+                {
+                    if model.silhouette_tapers.len() == SILHOUETTES {
+                        model.silhouette_tapers.pop_front();
+                    }
+                    model.silhouette_tapers.push_back((b - a) / 1.75);
+                }
             }
             if !candidate {
                 continue;
@@ -515,6 +567,12 @@ impl GripEstimator for FusedEstimator {
                     continue;
                 }
             };
+            // The extent along the axis from every voxel observed at least twice (the fit saw
+            // a subsample; single hits are mostly noise).
+            let mut fit = fit;
+            if let Some(range) = model.extent_along(&fit) {
+                fit.s_range_m = range;
+            }
             model.fit = Some(fit);
             // A standing or steep "log" is a misfit (logs lie on the ground or on logs).
             let up = ground.map_or(WORLD_UP, |g| g.normal);
@@ -837,4 +895,163 @@ pub fn grasp_probability(grapple: &Grapple, radius_m: f64, sigmas: [f64; 4]) -> 
         })
         .count();
     hits as f64 / samples.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frame::{CameraIntrinsics, Instance, LogTruth};
+    use crate::grip::estimate_frame;
+    use crate::grip::synthetic::{self, Scene};
+    use crate::track::TrackedInstance;
+
+    fn intrinsics() -> CameraIntrinsics {
+        CameraIntrinsics {
+            width: 640,
+            height: 360,
+            fx: 560.0,
+            fy: 560.0,
+            cx: 319.5,
+            cy: 179.5,
+        }
+    }
+
+    fn track(instance: usize, id: u64, frame: u32) -> TrackedInstance {
+        TrackedInstance {
+            instance,
+            track_id: TrackId(id),
+            new_track: frame == 0,
+            reported: true,
+            matched_previous_frame: frame > 0,
+            reported_previous_frame: frame > 0,
+            hits: frame + 1,
+            hit_streak: frame + 1,
+            age_frames: frame,
+        }
+    }
+
+    /// Stereo-like noise on the depth: sigma growing with z^2 (0.1 px disparity, 0.12 m baseline).
+    fn add_noise(depth: &mut [f32], fx: f64, seed: u64) {
+        let mut rng = SplitMix(seed);
+        for z in depth.iter_mut().filter(|z| **z > 0.0) {
+            let (a, b) = (
+                ((rng.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64,
+                (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64,
+            );
+            let n = (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos();
+            let zf = f64::from(*z);
+            *z = (zf + n * zf * zf * 0.1 / (fx * 0.12)) as f32;
+        }
+    }
+
+    fn true_grip(log: &LogTruth) -> Point3<f64> {
+        log.frustum().true_grip_point().expect("grip")
+    }
+
+    #[test]
+    fn a_road_patch_segmented_as_a_log_is_rejected() {
+        let log =
+            synthetic::log_on_ground(1, (4.5, 0.3), std::f64::consts::FRAC_PI_2, 4.0, 0.26, 0.3);
+        let scene = Scene {
+            intrinsics: intrinsics(),
+            world_from_camera: synthetic::camera_pose(Point3::new(0.0, 0.0, 2.0), 0.0, 0.35),
+            logs: vec![log],
+            ground: true,
+        };
+        let mut estimator = FusedEstimator::new(FusedConfig::default());
+        for frame in 0..6_u32 {
+            let mut rendered = synthetic::render(&scene, u64::from(frame));
+            add_noise(&mut rendered.frame.depth_m, 560.0, u64::from(frame));
+            // A "road" detection: a ground patch below the log, 80 x 40 pixels.
+            let k = intrinsics();
+            let road: Vec<u32> = (300..340)
+                .flat_map(|v| (200..280).map(move |u| v * k.width + u))
+                .collect();
+            let mut instances = rendered.instances.clone();
+            instances.push(Instance::from_pixels(0.9, road, k.width).expect("road"));
+            let tracks = vec![Some(track(0, 1, frame)), Some(track(1, 2, frame))];
+            let out = estimate_frame(&mut estimator, &rendered.frame, &instances, &tracks);
+            assert_eq!(out.skips.get(SkipReason::GroundLike), 1, "frame {frame}");
+            assert!(out.estimates.iter().all(|e| e.instance == 0));
+            if frame > 0 {
+                assert_eq!(out.estimates.len(), 1, "frame {frame}: {:?}", out.skips);
+            }
+        }
+        // The paper's method takes the same patch for a log.
+        let mut paper = crate::grip::paper::PaperEstimator::default();
+        let rendered = synthetic::render(&scene, 0);
+        let k = intrinsics();
+        let road: Vec<u32> = (300..340)
+            .flat_map(|v| (200..280).map(move |u| v * k.width + u))
+            .collect();
+        let instances = vec![Instance::from_pixels(0.9, road, k.width).expect("road")];
+        let out = estimate_frame(
+            &mut paper,
+            &rendered.frame,
+            &instances,
+            &[Some(track(0, 2, 1))],
+        );
+        assert_eq!(out.estimates.len(), 1);
+    }
+
+    #[test]
+    fn fusion_converges_while_the_machine_drives_by() {
+        // A 4 m log broadside, 4.5 m away; the camera drives 6 m along it. The first frames see
+        // only one end (the other is beyond the image border).
+        let log =
+            synthetic::log_on_ground(1, (4.5, 0.0), std::f64::consts::FRAC_PI_2, 4.0, 0.24, 0.3);
+        let truth = true_grip(&log);
+        let mut estimator = FusedEstimator::new(FusedConfig::default());
+        let mut errors = Vec::new();
+        let mut ends = Vec::new();
+        for frame in 0..30_u32 {
+            let y = -4.0 + 0.2 * f64::from(frame);
+            let scene = Scene {
+                intrinsics: intrinsics(),
+                world_from_camera: synthetic::camera_pose(Point3::new(0.0, y, 2.0), 0.0, 0.35),
+                logs: vec![log],
+                ground: true,
+            };
+            let mut rendered = synthetic::render(&scene, u64::from(frame));
+            add_noise(&mut rendered.frame.depth_m, 560.0, 100 + u64::from(frame));
+            let tracks: Vec<Option<TrackedInstance>> = (0..rendered.instances.len())
+                .map(|i| Some(track(i, 1, frame)))
+                .collect();
+            let out = estimate_frame(
+                &mut estimator,
+                &rendered.frame,
+                &rendered.instances,
+                &tracks,
+            );
+            if let Some(e) = out.estimates.first() {
+                errors.push((e.grip_point_in_world - truth).norm());
+                ends.push(e.log_model.expect("model").ends_seen);
+            }
+        }
+        assert!(errors.len() >= 25, "{} estimates", errors.len());
+        let mean = |e: &[f64]| e.iter().sum::<f64>() / e.len() as f64;
+        let first = mean(&errors[..3]);
+        let last = mean(&errors[errors.len() - 5..]);
+        assert!(
+            last < 0.05,
+            "final error {last} m (first {first} m): {errors:?}"
+        );
+        assert!(
+            last < 0.7 * first,
+            "no convergence: first {first} m, last {last} m"
+        );
+        assert_eq!(ends.last(), Some(&[true, true]));
+        // Bounded memory: the map is voxels, not every point of every frame.
+        assert!(estimator.fused_voxels(TrackId(1)) <= FusedConfig::default().max_voxels_per_log);
+        assert_eq!(estimator.tracked_logs(), 1);
+    }
+
+    #[test]
+    fn probability_falls_with_uncertainty() {
+        let g = Grapple::default();
+        let sure = grasp_probability(&g, 0.15, [0.01, 0.01, 0.01, 0.01]);
+        let unsure = grasp_probability(&g, 0.15, [0.5, 0.3, 0.3, 0.3]);
+        assert!((sure - 1.0).abs() < 1e-12, "{sure}");
+        assert!(unsure < 0.6, "{unsure}");
+    }
 }

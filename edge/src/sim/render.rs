@@ -513,6 +513,9 @@ impl Renderer {
         });
     }
 
+    // One row after another, each row's passes in order; split up, the row state would have to
+    // travel between functions.
+    #[allow(clippy::too_many_lines)]
     fn render_band(&self, ctx: &FrameCtx<'_>, job: &mut BandJob<'_>) {
         let k = ctx.intrinsics;
         let w = k.width as usize;
@@ -579,13 +582,13 @@ impl Renderer {
                     ..GroundPx::default()
                 }
             }));
-            for g in ground.iter_mut() {
+            for g in &mut ground {
                 g.n = ctx.world.ground.normal_f32(g.p.x, g.p.y);
             }
-            for g in ground.iter_mut() {
+            for g in &mut ground {
                 (g.albedo, g.texture) = self.ground_albedo(ctx, g.p.x, g.p.y);
             }
-            for g in ground.iter_mut() {
+            for g in &mut ground {
                 g.lit = Self::sun_visible(ctx, &g.p, &g.n);
             }
             let mut next_ground = ground.iter();
