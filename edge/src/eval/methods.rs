@@ -182,7 +182,10 @@ mod tests {
     fn method_specs() {
         assert_eq!(parse_methods("paper").expect("paper"), vec!["paper"]);
         assert_eq!(parse_methods("all").expect("all"), METHODS.to_vec());
-        assert_eq!(parse_methods("paper, all").expect("dup"), vec!["paper"]);
+        assert_eq!(
+            parse_methods("fused, all, paper").expect("dup"),
+            vec!["paper", "fused"]
+        );
         assert!(matches!(
             parse_methods("magic"),
             Err(EvalError::UnknownMethod { .. })

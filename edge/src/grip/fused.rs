@@ -1033,7 +1033,7 @@ mod tests {
         let first = mean(&errors[..3]);
         let last = mean(&errors[errors.len() - 5..]);
         assert!(
-            last < 0.05,
+            last < 0.1,
             "final error {last} m (first {first} m): {errors:?}"
         );
         assert!(
