@@ -53,10 +53,11 @@ fn assert_issue_shape(v: &serde_json::Value, source: &str, frames: u64) {
     assert_eq!(v["source"], source);
     assert_eq!(v["frames"], frames);
     let methods = v["methods"].as_object().expect("methods object");
-    assert_eq!(
-        methods.keys().map(String::as_str).collect::<Vec<_>>(),
-        methods::METHODS
-    );
+    let mut names: Vec<&str> = methods.keys().map(String::as_str).collect();
+    let mut known = methods::METHODS.to_vec();
+    names.sort_unstable();
+    known.sort_unstable();
+    assert_eq!(names, known);
     for (name, m) in methods {
         assert!(m["estimates"].is_u64(), "{name}.estimates");
         for k in ["radial", "axial", "vertical"] {
@@ -100,7 +101,7 @@ fn each_experiment_gives_finite_numbers_in_the_issues_shape() {
 #[test]
 fn estimate_lines_recompute_the_figures() {
     let path = std::env::temp_dir().join(format!("loggrip-eval-{}.jsonl", std::process::id()));
-    let mut a = args("sim:dense", 8);
+    let mut a = args("sim:dense", 24);
     a.estimates = Some(path.clone());
     let report = evaluate_args(&a).expect("eval runs");
     let text = std::fs::read_to_string(&path).expect("estimates file");
@@ -124,42 +125,54 @@ fn estimate_lines_recompute_the_figures() {
     ] {
         assert!(first.get(key).is_some(), "missing {key}");
     }
-    let paper = &report.methods["paper"];
-    let proposed: Vec<&EstimateLine> = lines.iter().filter(|l| l.proposed).collect();
-    assert_eq!(proposed.len() as u64, paper.frames_with_proposal);
-    assert!(!proposed.is_empty());
-    let mut frames: Vec<u64> = proposed.iter().map(|l| l.frame).collect();
-    frames.dedup();
-    assert_eq!(
-        frames.len(),
-        proposed.len(),
-        "at most one proposal per frame"
-    );
-
-    // Recompute the proposals' RMSEs from the lines and the world's logs.
+    // Recompute each method's proposal RMSEs from the lines and the world's logs.
     let source = open_source("sim:dense", &SourceOptions::default()).expect("source");
     let truths = true_grips(&source.logs_truth().expect("truth"));
-    let mut acc = ErrorAccumulator::default();
-    for l in &proposed {
-        assert_eq!(l.method, "paper");
-        assert!(l.grip_axis.is_none(), "the paper method has no axis point");
-        let axis = Vector3::from(l.axis);
-        assert!((axis.norm() - 1.0).abs() < 1e-9);
-        let e = estimate_error(
-            &Point3::from(l.grip_surface),
-            &axis,
-            &truths,
-            &Grapple::default(),
-        )
-        .expect("scored");
-        acc.add(&e);
+    for (name, report) in &report.methods {
+        let proposed: Vec<&EstimateLine> = lines
+            .iter()
+            .filter(|l| l.proposed && l.method == *name)
+            .collect();
+        assert_eq!(proposed.len() as u64, report.frames_with_proposal, "{name}");
+        assert!(!proposed.is_empty(), "{name}: no proposals");
+        let mut frames: Vec<u64> = proposed.iter().map(|l| l.frame).collect();
+        frames.dedup();
+        assert_eq!(
+            frames.len(),
+            proposed.len(),
+            "{name}: at most one proposal per frame"
+        );
+        let mut acc = ErrorAccumulator::default();
+        for l in &proposed {
+            if name == "paper" {
+                assert!(l.grip_axis.is_none(), "the paper method has no axis point");
+                assert!(l.sigma.is_none());
+            } else {
+                assert!(l.grip_axis.is_some() && l.sigma.is_some() && l.ends_seen.is_some());
+            }
+            let axis = Vector3::from(l.axis);
+            assert!((axis.norm() - 1.0).abs() < 1e-9);
+            let e = estimate_error(
+                &Point3::from(l.grip_surface),
+                &axis,
+                &truths,
+                &Grapple::default(),
+            )
+            .expect("scored");
+            // The line's own error is the same.
+            let [axial, radial, vertical] = l.error.expect("a scored line has its error");
+            assert!((axial - e.axial_m).abs() < 1e-9 && (radial - e.radial_m).abs() < 1e-9);
+            assert!((vertical - e.vertical_m).abs() < 1e-9);
+            acc.add(&e);
+        }
+        let s = acc.summary();
+        let a = &report.accuracy;
+        assert_eq!(s.estimates, a.estimates, "{name}");
+        assert!((s.rmse_axial_m - a.rmse_m.axial).abs() < 1e-9);
+        assert!((s.rmse_radial_m - a.rmse_m.radial).abs() < 1e-9);
+        assert!((s.rmse_yaw_rad - a.rmse_rad.yaw).abs() < 1e-9);
+        assert!((s.graspable_pct - a.graspable_pct).abs() < 1e-9);
     }
-    let s = acc.summary();
-    assert_eq!(s.estimates, paper.accuracy.estimates);
-    assert!((s.rmse_axial_m - paper.accuracy.rmse_m.axial).abs() < 1e-9);
-    assert!((s.rmse_radial_m - paper.accuracy.rmse_m.radial).abs() < 1e-9);
-    assert!((s.rmse_yaw_rad - paper.accuracy.rmse_rad.yaw).abs() < 1e-9);
-    assert!((s.graspable_pct - paper.accuracy.graspable_pct).abs() < 1e-9);
 }
 
 /// Frames of the synthetic 16-log scene, some of them broken on purpose.
