@@ -38,6 +38,7 @@ use super::cone_fit::{
 };
 use super::ground::{GroundConfig, SplitMix, fit_plane};
 use super::{GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipReason};
+use crate::cloud::DepthCloud;
 use crate::track::TrackId;
 
 /// The fused method's parameters.
@@ -85,6 +86,8 @@ pub struct FusedConfig {
     pub min_frames_fused: u32,
     /// Largest angle (rad) between a log's axis and the ground plane (logs lie down).
     pub max_axis_tilt_rad: f64,
+    /// Largest taper (radius change per metre) of a fit taken for a log (cedar: under 0.01).
+    pub max_taper: f64,
 }
 
 impl Default for FusedConfig {
@@ -99,7 +102,7 @@ impl Default for FusedConfig {
             voxel_count_cap: 20,
             max_voxel_age_frames: 450,
             max_points_per_mask: 4000,
-            ground_band_m: 0.03,
+            ground_band_m: 0.06,
             max_height_m: 1.5,
             min_raised_fraction: 0.35,
             raised_m: 0.06,
@@ -111,7 +114,8 @@ impl Default for FusedConfig {
             max_sigma_m: [0.05, 0.1, 0.05],
             ground_stride_px: 8,
             min_frames_fused: 5,
-            max_axis_tilt_rad: 0.25,
+            max_axis_tilt_rad: 0.15,
+            max_taper: 0.02,
         }
     }
 }
@@ -215,6 +219,53 @@ impl TrackModel {
             taper,
         })
     }
+}
+
+/// The camera-frame point of mask pixel `pixel` with its depth replaced by the median of the
+/// depths around it (a 7 x 7 window sampled every other pixel) that lie under the same mask:
+/// stereo depth noise runs along the rays, and on a curved surface a fit to raw points is
+/// biased by about sigma^2 / (2 r) (4 cm on a 15 cm log at 5 m); the median also drops flying
+/// pixels. `None` without depth.
+fn smoothed_point(
+    cloud: &DepthCloud<'_>,
+    labels: &[u16],
+    label: u16,
+    pixel: u32,
+    width: u32,
+) -> Option<Point3<f64>> {
+    let (u, v) = (pixel % width, pixel / width);
+    let centre = cloud.point_at(u, v)?;
+    let mut depths = [0.0f64; 16];
+    let mut n = 0;
+    for dv in [-3i32, -1, 1, 3] {
+        for du in [-3i32, -1, 1, 3] {
+            let (Some(uu), Some(vv)) = (u.checked_add_signed(du), v.checked_add_signed(dv)) else {
+                continue;
+            };
+            if uu >= width {
+                continue;
+            }
+            let neighbour = (vv * width + uu) as usize;
+            if labels.get(neighbour) != Some(&label) {
+                continue;
+            }
+            if let Some(p) = cloud.point_at(uu, vv) {
+                depths[n] = p.z;
+                n += 1;
+            }
+        }
+    }
+    if n < 5 {
+        return Some(centre);
+    }
+    let window = &mut depths[..n];
+    window.sort_by(f64::total_cmp);
+    let z = if n % 2 == 1 {
+        window[n / 2]
+    } else {
+        0.5 * (window[n / 2 - 1] + window[n / 2])
+    };
+    Some(Point3::from(centre.coords * (z / centre.z)))
 }
 
 /// Half the width of `points` across `axis` and the line of sight, measured over the middle of
@@ -335,7 +386,8 @@ pub struct FusedEstimator {
     config: FusedConfig,
     tracks: HashMap<TrackId, TrackModel>,
     points: Vec<Point3<f64>>,
-    covered: Vec<bool>,
+    /// Per pixel, 1 + the index of the instance whose mask covers it (0: none; overlaps: the last).
+    labels: Vec<u16>,
 }
 
 impl FusedEstimator {
@@ -399,12 +451,13 @@ impl GripEstimator for FusedEstimator {
         let frame_index = frame.index;
 
         // 1. Ground samples outside every mask.
-        self.covered.clear();
-        self.covered.resize(k.pixel_count(), false);
-        for instance in input.instances {
+        self.labels.clear();
+        self.labels.resize(k.pixel_count(), 0);
+        for (index, instance) in input.instances.iter().enumerate() {
+            let label = u16::try_from(index + 1).unwrap_or(u16::MAX);
             for &p in &instance.pixels {
-                if let Some(c) = self.covered.get_mut(p as usize) {
-                    *c = true;
+                if let Some(c) = self.labels.get_mut(p as usize) {
+                    *c = label;
                 }
             }
         }
@@ -415,7 +468,7 @@ impl GripEstimator for FusedEstimator {
         };
         for v in (stride / 2..h).step_by(stride as usize) {
             for u in (stride / 2..w).step_by(stride as usize) {
-                if self.covered[(v * w + u) as usize] {
+                if self.labels[(v * w + u) as usize] != 0 {
                     continue;
                 }
                 if let Some(p) = input.cloud.point_at(u, v) {
@@ -451,11 +504,17 @@ impl GripEstimator for FusedEstimator {
                 .len()
                 .div_ceil(config.max_points_per_mask.max(1));
             let pixels: Vec<u32> = instance.pixels.iter().step_by(step).copied().collect();
-            let skips = input.cloud.collect_under_mask(&pixels, &mut self.points);
-            if skips.outside_image > 0 {
+            if pixels.iter().any(|&p| p as usize >= k.pixel_count()) {
                 out.skips.add(SkipReason::MaskOutsideImage);
                 continue;
             }
+            let label = u16::try_from(index + 1).unwrap_or(u16::MAX);
+            self.points.clear();
+            self.points.extend(
+                pixels
+                    .iter()
+                    .filter_map(|&p| smoothed_point(&input.cloud, &self.labels, label, p, w)),
+            );
             if self.points.is_empty() {
                 without_depth += 1;
                 out.skips.add(SkipReason::NoDepthUnderMask);
@@ -574,13 +633,19 @@ impl GripEstimator for FusedEstimator {
                 fit.s_range_m = range;
             }
             model.fit = Some(fit);
-            // A standing or steep "log" is a misfit (logs lie on the ground or on logs).
+            // A standing or steep "log", or a strongly conical one, is a misfit (logs lie on the
+            // ground or on logs, and taper by a centimetre per metre or less).
             let up = ground.map_or(WORLD_UP, |g| g.normal);
-            if fit.axis.dot(&up).abs() > config.max_axis_tilt_rad.sin() {
+            if fit.axis.dot(&up).abs() > config.max_axis_tilt_rad.sin()
+                || fit.taper.abs() > config.max_taper
+            {
                 out.skips.add(SkipReason::DegenerateShape);
                 continue;
             }
             let seasoned = model.frames >= config.min_frames_fused;
+            if std::env::var_os("FUSED_DBG").is_some() {
+                eprintln!("DBG {} {} plane {:?} {:.4} c {:.4} {:.4} {:.4} d {:.4} {:.4} {:.4} r0 {:.4} k {:.5} contact {} sil {:?} s {:.3} {:.3} cam {:.3} {:.3} {:.3}", frame_index, track.track_id.0, ground.map(|g| [g.normal.x, g.normal.y, g.normal.z]), ground.map_or(0.0, |g| g.offset_m), fit.point_on_axis.x, fit.point_on_axis.y, fit.point_on_axis.z, fit.axis.x, fit.axis.y, fit.axis.z, fit.radius_m, fit.taper, fit.ground_contact, model.silhouette_radius().map(|m| m.radius_m), fit.s_range_m[0], fit.s_range_m[1], camera_in_world.x, camera_in_world.y, camera_in_world.z);
+            }
             observe_ends(model, &fit, &kept, input, pose);
             let Some(whole) = whole_log(&fit, &model.seen_ends, &config) else {
                 out.skips.add(SkipReason::DegenerateShape);
