@@ -88,6 +88,12 @@ pub struct FusedConfig {
     pub max_axis_tilt_rad: f64,
     /// Largest taper (radius change per metre) of a fit taken for a log (cedar: under 0.01).
     pub max_taper: f64,
+    /// The logs' taper, radius change per metre: mean and sigma of its size; its sign (which
+    /// end is the large one) comes from the silhouettes. The centre of gravity moves about 5 cm
+    /// per centimetre of radius difference, which the fit alone measures too coarsely.
+    /// Default: Japanese cedar, 0.8-2 cm per metre in diameter (docs/simulator.md). `None`: the
+    /// taper as measured.
+    pub nominal_taper: Option<[f64; 2]>,
 }
 
 impl Default for FusedConfig {
@@ -116,6 +122,7 @@ impl Default for FusedConfig {
             min_frames_fused: 5,
             max_axis_tilt_rad: 0.15,
             max_taper: 0.02,
+            nominal_taper: Some([0.007, 0.002]),
         }
     }
 }
@@ -199,25 +206,71 @@ struct TrackModel {
 const SILHOUETTES: usize = 40;
 
 impl TrackModel {
-    /// The radius from the silhouettes seen: a high quantile, because an occluded silhouette is
-    /// narrower, never wider, than the log.
-    fn silhouette_radius(&self) -> Option<RadiusMeasurement> {
+    /// The radius from the silhouettes seen (a high quantile, because an occluded silhouette is
+    /// narrower, never wider, than the log) and the taper along `axis`: its sign from the
+    /// silhouettes, its size from `nominal_taper` when given (else as measured). Also the
+    /// probability that the sign is wrong.
+    fn silhouette_radius(
+        &self,
+        axis: &Vector3<f64>,
+        nominal_taper: Option<[f64; 2]>,
+    ) -> Option<(RadiusMeasurement, f64)> {
         if self.silhouette_radii_m.len() < 3 {
             return None;
         }
         let mut r: Vec<f64> = self.silhouette_radii_m.iter().copied().collect();
         r.sort_by(f64::total_cmp);
         let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
+        let mut p_wrong = 0.5;
         let taper = (self.silhouette_tapers.len() >= 3).then(|| {
             let mut t: Vec<f64> = self.silhouette_tapers.iter().copied().collect();
             t.sort_by(f64::total_cmp);
-            (t[t.len() / 2], 0.004)
+            let median = t[t.len() / 2];
+            let n = t.len() as f64;
+            let mean = t.iter().sum::<f64>() / n;
+            let sd = (t.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+            // Standard error of a median: 1.25 sd / sqrt(n).
+            let se = (1.2533 * sd / n.sqrt()).max(1e-6);
+            p_wrong = normal_cdf(-median.abs() / se);
+            let along = median * canonical_sign(axis);
+            match nominal_taper {
+                Some([size, sigma]) => (along.signum() * size, sigma),
+                None => (along, 0.004),
+            }
         });
-        Some(RadiusMeasurement {
-            radius_m: r[at],
-            sigma_m: 0.015,
-            taper,
-        })
+        Some((
+            RadiusMeasurement {
+                radius_m: r[at],
+                sigma_m: 0.015,
+                taper,
+            },
+            p_wrong,
+        ))
+    }
+}
+
+/// `+1` or `-1`: the sign that turns `axis` into its canonical direction (positive x, or
+/// positive y along the y axis), so tapers measured along fits of either sign add up.
+fn canonical_sign(axis: &Vector3<f64>) -> f64 {
+    if axis.x > 1e-9 || (axis.x.abs() <= 1e-9 && axis.y >= 0.0) {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// The standard normal distribution function (Abramowitz-Stegun 7.1.26, error below 1.5e-7).
+fn normal_cdf(x: f64) -> f64 {
+    let z = x.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * z);
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    let erf = 1.0 - poly * (-z * z).exp();
+    if x >= 0.0 {
+        0.5 * (1.0 + erf)
+    } else {
+        0.5 * (1.0 - erf)
     }
 }
 
@@ -592,7 +645,9 @@ impl GripEstimator for FusedEstimator {
                     if model.silhouette_tapers.len() == SILHOUETTES {
                         model.silhouette_tapers.pop_front();
                     }
-                    model.silhouette_tapers.push_back((b - a) / 1.75);
+                    model
+                        .silhouette_tapers
+                        .push_back((b - a) / 1.75 * canonical_sign(&fit.axis));
                 }
             }
             if !candidate {
@@ -606,12 +661,15 @@ impl GripEstimator for FusedEstimator {
                 .fold(Vector3::zeros(), |acc, p| acc + p.point.coords)
                 / fit_points.len().max(1) as f64;
             let towards = centroid - camera_in_world.coords;
+            let start_axis = model.fit.map_or(Vector3::x(), |f| f.axis.into_inner());
+            let silhouette = model.silhouette_radius(&start_axis, config.nominal_taper);
+            let taper_p_wrong = silhouette.map_or(0.5, |(_, p)| p);
             let fit = match fit_cone_with(
                 &fit_points,
                 model.fit.as_ref(),
                 &towards,
                 ground.as_ref(),
-                model.silhouette_radius(),
+                silhouette.map(|(m, _)| m),
                 &config.cone,
             ) {
                 Ok(fit) => fit,
@@ -643,9 +701,6 @@ impl GripEstimator for FusedEstimator {
                 continue;
             }
             let seasoned = model.frames >= config.min_frames_fused;
-            if std::env::var_os("FUSED_DBG").is_some() {
-                eprintln!("DBG {} {} plane {:?} {:.4} c {:.4} {:.4} {:.4} d {:.4} {:.4} {:.4} r0 {:.4} k {:.5} contact {} sil {:?} s {:.3} {:.3} cam {:.3} {:.3} {:.3}", frame_index, track.track_id.0, ground.map(|g| [g.normal.x, g.normal.y, g.normal.z]), ground.map_or(0.0, |g| g.offset_m), fit.point_on_axis.x, fit.point_on_axis.y, fit.point_on_axis.z, fit.axis.x, fit.axis.y, fit.axis.z, fit.radius_m, fit.taper, fit.ground_contact, model.silhouette_radius().map(|m| m.radius_m), fit.s_range_m[0], fit.s_range_m[1], camera_in_world.x, camera_in_world.y, camera_in_world.z);
-            }
             observe_ends(model, &fit, &kept, input, pose);
             let Some(whole) = whole_log(&fit, &model.seen_ends, &config) else {
                 out.skips.add(SkipReason::DegenerateShape);
@@ -653,7 +708,7 @@ impl GripEstimator for FusedEstimator {
             };
 
             // 5. Grip point and its uncertainty.
-            let Some(grip) = grip_of(&whole, &fit, &config) else {
+            let Some(grip) = grip_of(&whole, &fit, taper_p_wrong, &config) else {
                 out.skips.add(SkipReason::DegenerateShape);
                 continue;
             };
@@ -845,7 +900,12 @@ fn up_perpendicular(axis: &Vector3<f64>) -> Option<Vector3<f64>> {
 }
 
 /// The grip on the top surface above the centre of gravity, its uncertainty and probability.
-fn grip_of(whole: &LogModel, fit: &ConeFit, config: &FusedConfig) -> Option<Grip> {
+fn grip_of(
+    whole: &LogModel,
+    fit: &ConeFit,
+    taper_p_wrong: f64,
+    config: &FusedConfig,
+) -> Option<Grip> {
     let along = whole.large_end - whole.small_end;
     let length = along.norm();
     let from_small =
@@ -895,9 +955,13 @@ fn grip_of(whole: &LogModel, fit: &ConeFit, config: &FusedConfig) -> Option<Grip
     } else {
         [SIGMA_FLOOR_UNSUPPORTED_M; 2]
     };
+    // Which end is the large one decides on which side of the middle the centre of gravity
+    // lies: a wrong taper sign moves it by twice its offset from the middle.
+    let offset = (from_small - 0.5 * length).abs();
+    let flip_var = taper_p_wrong * (1.0 - taper_p_wrong) * (2.0 * offset).powi(2);
     let sigma_m = [
         (var(&radial) + floor_r * floor_r).sqrt(),
-        (var(&axial) + end_sigma * end_sigma).sqrt(),
+        (var(&axial) + end_sigma * end_sigma + flip_var).sqrt(),
         (var(&vertical) + floor_v * floor_v).sqrt(),
     ];
     // Axis direction uncertainty: the tilt parameters (a1, a2) projected on radial / vertical.
