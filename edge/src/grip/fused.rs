@@ -107,7 +107,7 @@ impl Default for FusedConfig {
             max_voxels_per_log: 20_000,
             voxel_count_cap: 20,
             max_voxel_age_frames: 450,
-            max_points_per_mask: 4000,
+            max_points_per_mask: 2000,
             ground_band_m: 0.06,
             max_height_m: 1.5,
             min_raised_fraction: 0.35,
@@ -142,13 +142,13 @@ pub struct LogModel {
 /// Uncertainty every estimate has across the log (radial, vertical; m): pose jitter, the voxel
 /// grid and model error for a log resting on the ground (the contact prior holds the axis
 /// height, so vertical is the better known)...
-const SIGMA_FLOOR_M: [f64; 2] = [0.035, 0.015];
+const SIGMA_FLOOR_M: [f64; 2] = [0.025, 0.01];
 /// ... and for a log resting on other logs or on nothing seen: a one-sided surface fit leaves
 /// radius and axis depth coupled, which the covariance of the fit alone underrates (measured on
 /// the dense pile's second layer, docs/evaluation.md).
 const SIGMA_FLOOR_UNSUPPORTED_M: f64 = 0.08;
 /// Uncertainty of an observed end along the axis (m).
-const SIGMA_END_M: f64 = 0.06;
+const SIGMA_END_M: f64 = 0.1;
 /// Spread of real log lengths around the nominal one (m).
 const SIGMA_LENGTH_M: f64 = 0.05;
 /// How far beyond an end (m) the background must be seen.
