@@ -1,16 +1,18 @@
-//! Perception benchmark: the paper's grip estimation and SORT tracking for one 1280x720 frame
-//! with 16 logs.
+//! Perception benchmark: the paper's and the fused grip estimation and SORT tracking for one
+//! 1280x720 frame with 16 logs.
 //!
 //! Run: `cargo bench -p loggrip-edge --bench perception`
 //!
 //! Targets (issue 4): grip estimation median <= 3 ms per frame on the 2-core development machine
-//! (the paper: 35 ms on an i9-10900K), tracking <= 0.5 ms per frame. The scene is
+//! (the paper: 35 ms on an i9-10900K), tracking <= 0.5 ms per frame; the fused method (issue 8)
+//! at most 5 ms more than the paper's. The scene is
 //! `grip::synthetic::sixteen_logs()`: exact depth from a ray-cast, every log a grip candidate, so
 //! every mask is processed. Plain `std::time::Instant` timing (no criterion: not a dependency).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
+use loggrip_edge::grip::fused::{FusedConfig, FusedEstimator};
 use loggrip_edge::grip::paper::PaperEstimator;
 use loggrip_edge::grip::{self, synthetic};
 use loggrip_edge::track::kalman::BoxPx;
@@ -108,7 +110,47 @@ fn main() {
             start.elapsed()
         })
         .collect();
-    report("grip estimation (paper)", runs, &summarise(samples), 3.0);
+    let paper_summary = summarise(samples);
+    report("grip estimation (paper)", runs, &paper_summary, 3.0);
+
+    // The fused method on the same frames (issue 8: at most 5 ms more than the paper's). The
+    // frame is fed again and again with a rising index, so every log's voxel map fills up and
+    // every log is fitted each frame: the steady state of a drive-by, 16 candidates at once.
+    let mut fused = FusedEstimator::new(FusedConfig::default());
+    let mut frame = rendered.frame.clone();
+    let mut run_fused = |index: u64| {
+        frame.index = index;
+        grip::estimate_frame(
+            &mut fused,
+            black_box(&frame),
+            black_box(&rendered.instances),
+            black_box(&tracks),
+        )
+    };
+    for index in 0..30 {
+        black_box(run_fused(index));
+    }
+    let check = run_fused(30);
+    println!(
+        "fused: {} estimates, proposal at {:.2} m, {} skips",
+        check.estimates.len(),
+        check.proposal().map_or(f64::NAN, |e| e.range_m),
+        check.skips.total()
+    );
+    let runs = 100;
+    let samples: Vec<Duration> = (0..runs)
+        .map(|i| {
+            let start = Instant::now();
+            black_box(run_fused(31 + i as u64));
+            start.elapsed()
+        })
+        .collect();
+    report(
+        "grip estimation (fused)",
+        runs,
+        &summarise(samples),
+        paper_summary.median + 5.0,
+    );
 
     // Tracking: the 16 boxes drifting and jittering over a long sequence, one update per frame.
     let base: Vec<BoxPx> = rendered

@@ -128,6 +128,13 @@ impl<'a> DepthCloud<'a> {
         ))
     }
 
+    /// The depth of pixel index `pixel` (m); `None` without depth or outside the image.
+    #[inline]
+    pub fn depth_at(&self, pixel: u32) -> Option<f64> {
+        let depth_m = *self.depth_m.get(pixel as usize)?;
+        is_valid_depth(depth_m).then_some(f64::from(depth_m))
+    }
+
     /// The point of pixel `(u, v)`, camera frame; `None` without depth or outside the image.
     pub fn point_at(&self, u: u32, v: u32) -> Option<Point3<f64>> {
         (u < self.width && v < self.height)

@@ -277,25 +277,25 @@ impl EvalReport {
             None,
             "on the border (%)",
         ));
-        let machine = |label: &str, f: &dyn Fn(&AccuracyReport) -> f64| {
+        let machine = |label: &str, f: &dyn Fn(&AccuracyReport) -> String| {
             let mut row = vec![label.to_owned()];
-            row.extend(self.methods.values().map(|m| m3(f(&m.machine_frame))));
+            row.extend(self.methods.values().map(|m| f(&m.machine_frame)));
             if paper.is_some() {
                 row.push("-".to_owned());
             }
             row
         };
         rows.push(machine("machine frame: RMSE radial (m)", &|a| {
-            a.rmse_m.radial
+            m3(a.rmse_m.radial)
         }));
         rows.push(machine("machine frame: RMSE axial (m)", &|a| {
-            a.rmse_m.axial
+            m3(a.rmse_m.axial)
         }));
         rows.push(machine("machine frame: RMSE vertical (m)", &|a| {
-            a.rmse_m.vertical
+            m3(a.rmse_m.vertical)
         }));
         rows.push(machine("machine frame: graspable (%)", &|a| {
-            a.graspable_pct
+            format!("{:.1}", a.graspable_pct)
         }));
         self.push_stage_rows(&mut rows, paper.is_some());
 

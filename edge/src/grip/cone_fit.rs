@@ -412,9 +412,10 @@ fn iterate(
         let shift = s_mid;
         state.c += state.d * shift;
         state.r0 += state.k * shift;
-        let small = step.fixed_rows::<2>(0).norm() < 1e-5
-            && step.fixed_rows::<2>(2).norm() < 1e-6
-            && step[4].abs() < 1e-5;
+        // Converged: the axis moved less than 0.1 mm and turned less than 0.01 mrad.
+        let small = step.fixed_rows::<2>(0).norm() < 1e-4
+            && step.fixed_rows::<2>(2).norm() < 1e-5
+            && step[4].abs() < 1e-4;
         if small && iteration > 1 {
             break;
         }

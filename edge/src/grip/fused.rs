@@ -265,7 +265,8 @@ fn normal_cdf(x: f64) -> f64 {
     let t = 1.0 / (1.0 + 0.327_591_1 * z);
     let poly = t
         * (0.254_829_592
-            + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+            + t * (-0.284_496_736
+                + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
     let erf = 1.0 - poly * (-z * z).exp();
     if x >= 0.0 {
         0.5 * (1.0 + erf)
@@ -302,8 +303,8 @@ fn smoothed_point(
             if labels.get(neighbour) != Some(&label) {
                 continue;
             }
-            if let Some(p) = cloud.point_at(uu, vv) {
-                depths[n] = p.z;
+            if let Some(z) = cloud.depth_at(neighbour as u32) {
+                depths[n] = z;
                 n += 1;
             }
         }
@@ -312,11 +313,14 @@ fn smoothed_point(
         return Some(centre);
     }
     let window = &mut depths[..n];
-    window.sort_by(f64::total_cmp);
+    let (below, upper, _) = window.select_nth_unstable_by(n / 2, f64::total_cmp);
+    let upper = *upper;
     let z = if n % 2 == 1 {
-        window[n / 2]
+        upper
     } else {
-        0.5 * (window[n / 2 - 1] + window[n / 2])
+        // The largest of the lower half.
+        let lower = below.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lower + upper)
     };
     Some(Point3::from(centre.coords * (z / centre.z)))
 }
@@ -396,9 +400,12 @@ impl TrackModel {
     /// those observed twice or more).
     fn extent_along(&self, fit: &ConeFit) -> Option<[f64; 2]> {
         let limit = 3.0 * fit.residual_sigma_m.max(0.01);
+        // At most about 6000 voxels (evenly spread) bound the cost.
+        let step = self.voxels.len().div_ceil(6000).max(1);
         let mut s: Vec<f64> = self
             .voxels
             .values()
+            .step_by(step)
             .filter(|v| v.count >= 2)
             .map(|v| Point3::from(v.sum / f64::from(v.count)))
             .filter(|p| fit.residual_m(p).abs() < limit)
@@ -655,7 +662,7 @@ impl GripEstimator for FusedEstimator {
             }
 
             // 4. Whole-log model.
-            let fit_points = model.fit_points(1500);
+            let fit_points = model.fit_points(1000);
             let centroid = fit_points
                 .iter()
                 .fold(Vector3::zeros(), |acc, p| acc + p.point.coords)

@@ -81,12 +81,15 @@ pub fn fit_plane(points: &[Point3<f64>], config: &GroundConfig, seed: u64) -> Op
     }
     let min_up = config.max_tilt_rad.cos();
     let mut rng = SplitMix(seed ^ 0x6A09_E667_F3BC_C908);
-    let count = |normal: &Vector3<f64>, offset: f64| {
-        points
-            .iter()
+    let count_in = |set: &[Point3<f64>], normal: &Vector3<f64>, offset: f64| {
+        set.iter()
             .filter(|p| (normal.dot(&p.coords) - offset).abs() < config.inlier_m)
             .count()
     };
+    let count = |normal: &Vector3<f64>, offset: f64| count_in(points, normal, offset);
+    // Hypotheses are scored on an even subsample (at most 400 points): the ranking needs no more.
+    let step = n.div_ceil(400).max(1);
+    let scoring: Vec<Point3<f64>> = points.iter().step_by(step).copied().collect();
     let mut best: Option<(Vector3<f64>, f64, usize)> = None;
     for _ in 0..config.iterations {
         let (i, j, k) = (rng.below(n), rng.below(n), rng.below(n));
@@ -104,7 +107,7 @@ pub fn fit_plane(points: &[Point3<f64>], config: &GroundConfig, seed: u64) -> Op
             continue;
         }
         let offset = normal.dot(&a.coords);
-        let inliers = count(&normal, offset);
+        let inliers = count_in(&scoring, &normal, offset);
         if best.is_none_or(|(_, _, b)| inliers > b) {
             best = Some((normal, offset, inliers));
         }
