@@ -113,44 +113,7 @@ fn main() {
     let paper_summary = summarise(samples);
     report("grip estimation (paper)", runs, &paper_summary, 3.0);
 
-    // The fused method on the same frames (issue 8: at most 5 ms more than the paper's). The
-    // frame is fed again and again with a rising index, so every log's voxel map fills up and
-    // every log is fitted each frame: the steady state of a drive-by, 16 candidates at once.
-    let mut fused = FusedEstimator::new(FusedConfig::default());
-    let mut frame = rendered.frame.clone();
-    let mut run_fused = |index: u64| {
-        frame.index = index;
-        grip::estimate_frame(
-            &mut fused,
-            black_box(&frame),
-            black_box(&rendered.instances),
-            black_box(&tracks),
-        )
-    };
-    for index in 0..30 {
-        black_box(run_fused(index));
-    }
-    let check = run_fused(30);
-    println!(
-        "fused: {} estimates, proposal at {:.2} m, {} skips",
-        check.estimates.len(),
-        check.proposal().map_or(f64::NAN, |e| e.range_m),
-        check.skips.total()
-    );
-    let runs = 100;
-    let samples: Vec<Duration> = (0..runs)
-        .map(|i| {
-            let start = Instant::now();
-            black_box(run_fused(31 + i as u64));
-            start.elapsed()
-        })
-        .collect();
-    report(
-        "grip estimation (fused)",
-        runs,
-        &summarise(samples),
-        paper_summary.median + 5.0,
-    );
+    bench_fused(&rendered, &tracks, paper_summary.median);
 
     // Tracking: the 16 boxes drifting and jittering over a long sequence, one update per frame.
     let base: Vec<BoxPx> = rendered
@@ -196,5 +159,51 @@ fn main() {
         frames as usize,
         &summarise(samples),
         0.5,
+    );
+}
+
+/// The fused method on the frame of the paper's benchmark (issue 8: at most 5 ms more than the
+/// paper's). The frame is fed again and again with a rising index, so every log's voxel map
+/// fills up and every log is fitted each frame: the steady state of a drive-by, 16 candidates at
+/// once.
+fn bench_fused(
+    rendered: &synthetic::Rendered,
+    tracks: &[Option<TrackedInstance>],
+    paper_median_ms: f64,
+) {
+    let mut fused = FusedEstimator::new(FusedConfig::default());
+    let mut frame = rendered.frame.clone();
+    let mut run_fused = |index: u64| {
+        frame.index = index;
+        grip::estimate_frame(
+            &mut fused,
+            black_box(&frame),
+            black_box(&rendered.instances),
+            black_box(tracks),
+        )
+    };
+    for index in 0..30 {
+        black_box(run_fused(index));
+    }
+    let check = run_fused(30);
+    println!(
+        "fused: {} estimates, proposal at {:.2} m, {} skips",
+        check.estimates.len(),
+        check.proposal().map_or(f64::NAN, |e| e.range_m),
+        check.skips.total()
+    );
+    let runs = 100;
+    let samples: Vec<Duration> = (0..runs)
+        .map(|i| {
+            let start = Instant::now();
+            black_box(run_fused(31 + i as u64));
+            start.elapsed()
+        })
+        .collect();
+    report(
+        "grip estimation (fused)",
+        runs,
+        &summarise(samples),
+        paper_median_ms + 5.0,
     );
 }
