@@ -337,6 +337,7 @@ fn self_verdict(grapple: &Grapple, estimate: &GripEstimate) -> GraspVerdict {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::grip::fused::{FusedConfig, FusedEstimator};
     use crate::grip::paper::{PaperConfig, PaperEstimator};
     use crate::segment::oracle::{DetectorErrorModel, OracleSegmenter};
     use crate::sim::source::{SourceOptions, open_source};
@@ -508,5 +509,48 @@ mod tests {
             candidates_seen > 0,
             "logs tracked for two frames become candidates"
         );
+    }
+
+    #[test]
+    fn fused_candidates_carry_their_uncertainty_over_the_protocol() {
+        let mut source = open_source(
+            "sim:dense",
+            &SourceOptions {
+                frames: Some(14),
+                threads: Some(1),
+                ..SourceOptions::default()
+            },
+        )
+        .unwrap();
+        let mut pipeline = Pipeline::new(
+            Box::new(OracleSegmenter::new(DetectorErrorModel::default())),
+            Box::new(FusedEstimator::new(FusedConfig::default())),
+            GripMethod::Fused,
+            PipelineConfig::default(),
+        );
+        let mut sender = Sender::new(
+            SiteId::new("t").unwrap(),
+            MachineId::new("m").unwrap(),
+            SessionEpoch(1),
+        );
+        let mut with_uncertainty = 0;
+        while let Some(frame) = source.next_frame() {
+            let out = pipeline.process(&frame.unwrap(), 0).unwrap();
+            let c = sender.encode(out.candidates.clone(), 0).unwrap();
+            // The operator's decoder (with its validation) takes them as they are.
+            assert_eq!(decode::<GripCandidates>(&c).unwrap().body, out.candidates);
+            for candidate in &out.candidates.candidates {
+                assert_eq!(candidate.method, GripMethod::Fused);
+                assert!(candidate.grip_axis_world_m.is_some());
+                let u = candidate
+                    .uncertainty
+                    .expect("fused candidates know their sigma");
+                let p = candidate.grasp.probability.expect("and their probability");
+                assert!(u.radial_m > 0.0 && u.axial_m > 0.0 && u.vertical_m > 0.0);
+                assert!((0.0..=1.0).contains(&p));
+                with_uncertainty += 1;
+            }
+        }
+        assert!(with_uncertainty > 0, "no fused candidates in 14 frames");
     }
 }
