@@ -68,21 +68,7 @@ fn main() {
     );
 
     // Grip estimation: every instance a candidate (tracked in the previous and this frame).
-    let tracks: Vec<Option<TrackedInstance>> = (0..rendered.instances.len())
-        .map(|i| {
-            Some(TrackedInstance {
-                instance: i,
-                track_id: TrackId(i as u64 + 1),
-                new_track: false,
-                reported: true,
-                matched_previous_frame: true,
-                reported_previous_frame: true,
-                hits: 10,
-                hit_streak: 10,
-                age_frames: 10,
-            })
-        })
-        .collect();
+    let tracks = candidate_tracks(rendered.instances.len());
     let mut paper = PaperEstimator::default();
     let mut run_grip = || {
         grip::estimate_frame(
@@ -206,4 +192,23 @@ fn bench_fused(
         &summarise(samples),
         paper_median_ms + 5.0,
     );
+}
+
+/// Every instance a candidate: tracked in the previous and this frame.
+fn candidate_tracks(count: usize) -> Vec<Option<TrackedInstance>> {
+    (0..count)
+        .map(|i| {
+            Some(TrackedInstance {
+                instance: i,
+                track_id: TrackId(i as u64 + 1),
+                new_track: false,
+                reported: true,
+                matched_previous_frame: true,
+                reported_previous_frame: true,
+                hits: 10,
+                hit_streak: 10,
+                age_frames: 10,
+            })
+        })
+        .collect()
 }
