@@ -129,11 +129,13 @@ impl Pipeline {
             &instances,
             &tracks.per_instance,
         );
+        let estimator = &self.estimator;
         grips.proposed = steer(
             &grips.estimates,
             grips.proposed,
             &self.choices,
             &self.config.selection,
+            &|e: &GripEstimate| estimator.proposable(e),
         );
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| b.duration_since(a).as_secs_f64() * 1e3;
@@ -208,12 +210,14 @@ impl Pipeline {
 
 /// The proposal after the operator's choices: the selected log's candidate when the frame has
 /// one; otherwise the estimator's proposal unless it is on a rejected log, in which case the
-/// proposal rule runs again without the rejected logs.
+/// proposal rule runs again without the rejected logs, among the estimates the estimator would
+/// propose at all (`proposable`: the fused method's certainty thresholds).
 fn steer(
     estimates: &[GripEstimate],
     proposed: Option<usize>,
     choices: &Choices,
     selection: &SelectionConfig,
+    proposable: &dyn Fn(&GripEstimate) -> bool,
 ) -> Option<usize> {
     if let Some(selected) = choices.selected_track
         && let Some(index) = estimates
@@ -231,7 +235,7 @@ fn steer(
             let others: Vec<GripEstimate> = estimates
                 .iter()
                 .map(|e| GripEstimate {
-                    candidate: e.candidate && !rejected(e),
+                    candidate: e.candidate && !rejected(e) && proposable(e),
                     ..e.clone()
                 })
                 .collect();
@@ -354,7 +358,8 @@ mod tests {
             estimate(2, 5.0, true),
             estimate(3, 5.5, true),
         ];
-        let steered = |choices: &Choices| steer(&estimates, Some(0), choices, &selection);
+        let any = |e: &GripEstimate| e.candidate;
+        let steered = |choices: &Choices| steer(&estimates, Some(0), choices, &selection, &any);
         assert_eq!(steered(&Choices::default()), Some(0));
         let choose = |selected: Option<u64>, rejected: &[u64]| Choices {
             selected_track: selected.map(TrackId),
@@ -373,8 +378,20 @@ mod tests {
         assert_eq!(steered(&choose(None, &[2])), Some(0));
         // No proposal stays no proposal unless a log is selected.
         assert_eq!(
-            steer(&estimates, None, &choose(None, &[0]), &selection),
+            steer(&estimates, None, &choose(None, &[0]), &selection, &any),
             None
+        );
+        // The next one must be one the estimator would propose at all (log 2 is uncertain).
+        let not_two = |e: &GripEstimate| e.candidate && e.instance != 2;
+        assert_eq!(
+            steer(
+                &estimates,
+                Some(0),
+                &choose(None, &[0]),
+                &selection,
+                &not_two
+            ),
+            Some(3)
         );
     }
 

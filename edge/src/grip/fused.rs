@@ -500,6 +500,13 @@ impl GripEstimator for FusedEstimator {
         "fused"
     }
 
+    /// A candidate whose grasp probability and sigmas pass the thresholds. (Logs with too few
+    /// frames of evidence are also passed over by [`Self::estimate`]; they are not candidates
+    /// long enough to matter here.)
+    fn proposable(&self, e: &GripEstimate) -> bool {
+        e.candidate && certain(e, &self.config)
+    }
+
     #[allow(clippy::too_many_lines)]
     fn estimate(&mut self, input: &GripInput<'_>) -> GripOutput {
         let mut out = GripOutput::default();
@@ -787,12 +794,7 @@ impl GripEstimator for FusedEstimator {
             .iter()
             .enumerate()
             .map(|(i, e)| {
-                let certain = !unseasoned.contains(&i)
-                    && e.grasp_probability
-                        .is_some_and(|p| p >= config.min_grasp_probability)
-                    && e.sigma_m.is_some_and(|s| {
-                        s.iter().zip(config.max_sigma_m).all(|(s, max)| *s <= max)
-                    });
+                let certain = !unseasoned.contains(&i) && certain(e, &config);
                 if e.candidate && !certain && config.selection.in_range(e.range_m) {
                     out.skips.add(SkipReason::Uncertain);
                 }
@@ -805,6 +807,14 @@ impl GripEstimator for FusedEstimator {
         out.proposed = super::select_proposal(&proposable, &config.selection, &mut out.skips);
         out
     }
+}
+
+/// Whether `e`'s grasp probability and sigmas pass `config`'s thresholds.
+fn certain(e: &GripEstimate, config: &FusedConfig) -> bool {
+    e.grasp_probability
+        .is_some_and(|p| p >= config.min_grasp_probability)
+        && e.sigma_m
+            .is_some_and(|s| s.iter().zip(config.max_sigma_m).all(|(s, max)| *s <= max))
 }
 
 /// Records the ends of `fit` that this frame shows: inside the image, reached by this frame's
@@ -1204,6 +1214,24 @@ mod tests {
         assert!(estimator.fused_voxels(TrackId(1)) <= FusedConfig::default().max_voxels_per_log);
         assert!(estimator.fused_voxels(TrackId(1)) > 100);
         assert_eq!(estimator.tracked_logs(), 1);
+    }
+
+    #[test]
+    fn only_certain_candidates_are_proposable() {
+        let estimator = FusedEstimator::new(FusedConfig::default());
+        let mut e = crate::grip::tests::estimate(0, 4.0, true);
+        assert!(!estimator.proposable(&e), "no sigma, no probability");
+        e.sigma_m = Some([0.02, 0.05, 0.01]);
+        e.grasp_probability = Some(0.99);
+        assert!(estimator.proposable(&e));
+        e.sigma_m = Some([0.02, 0.2, 0.01]);
+        assert!(!estimator.proposable(&e), "axial sigma over 10 cm");
+        e.sigma_m = Some([0.02, 0.05, 0.01]);
+        e.grasp_probability = Some(0.5);
+        assert!(!estimator.proposable(&e), "probability under 0.9");
+        e.grasp_probability = Some(0.99);
+        e.candidate = false;
+        assert!(!estimator.proposable(&e));
     }
 
     #[test]

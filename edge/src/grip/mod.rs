@@ -275,6 +275,12 @@ pub trait GripEstimator {
     /// Estimates the grips of `input`'s instances and proposes one. Never panics on bad input:
     /// what it cannot use it skips and counts.
     fn estimate(&mut self, input: &GripInput<'_>) -> GripOutput;
+    /// Whether the method would propose candidate estimate `e` at all (its own conditions
+    /// beyond the shared proposal rule); used when the operator's choices make the proposal
+    /// run again. Every candidate by default.
+    fn proposable(&self, e: &GripEstimate) -> bool {
+        e.candidate
+    }
 }
 
 /// Builds the [`GripInput`] and runs `estimator` on it; a frame that fails the frame-level checks
