@@ -93,8 +93,6 @@ pub struct ConeFit {
     pub s_range_m: [f64; 2],
     /// Robust residual scale (m).
     pub residual_sigma_m: f64,
-    /// Points within 3 sigma of the surface.
-    pub inliers: usize,
     /// Whether the ground contact prior was used.
     pub ground_contact: bool,
     /// Covariance of `[b1, b2, a1, a2, r0, k]` in the local frame `basis` at the solution.
@@ -161,54 +159,49 @@ pub fn fit_cone(
     ground: Option<&GroundPlane>,
     config: &ConeFitConfig,
 ) -> Result<ConeFit, ConeFitError> {
-    fit_cone_from(points, None, towards_points, ground, config)
+    fit_cone_with(
+        points,
+        None,
+        towards_points,
+        ground,
+        ShapePriors::default(),
+        config,
+    )
 }
 
-/// [`fit_cone`] started from an earlier fit of the same log (`start`), which saves most of the
-/// iterations when the points changed little (a log fused over frames).
-pub fn fit_cone_from(
-    points: &[FitPoint],
-    start: Option<&ConeFit>,
-    towards_points: &Vector3<f64>,
-    ground: Option<&GroundPlane>,
-    config: &ConeFitConfig,
-) -> Result<ConeFit, ConeFitError> {
-    fit_cone_with(points, start, towards_points, ground, None, config)
-}
-
-/// A radius measured apart from the surface fit (e.g. from the silhouette's width): mean and
-/// sigma (m) at the middle of the points; it replaces the weak radius prior.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct RadiusMeasurement {
-    pub radius_m: f64,
-    pub sigma_m: f64,
-    /// A measured taper (radius change per metre along the axis) and its sigma, if any.
+/// Priors measured apart from the surface fit, each replacing the config's weak one when given:
+/// the radius at the middle of the points (e.g. from the silhouette's width) and the taper
+/// (radius change per metre along the axis), each as (mean, sigma).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ShapePriors {
+    pub radius_m: Option<(f64, f64)>,
     pub taper: Option<(f64, f64)>,
 }
 
-/// [`fit_cone_from`] with a measured radius.
+/// [`fit_cone`] started from an earlier fit of the same log (`start`, which saves most of the
+/// iterations when the points changed little: a log fused over frames), with measured `priors`.
 pub fn fit_cone_with(
     points: &[FitPoint],
     start: Option<&ConeFit>,
     towards_points: &Vector3<f64>,
     ground: Option<&GroundPlane>,
-    radius: Option<RadiusMeasurement>,
+    priors: ShapePriors,
     config: &ConeFitConfig,
 ) -> Result<ConeFit, ConeFitError> {
     let mut config = *config;
-    if let Some(m) = radius
-        && m.radius_m.is_finite()
-        && m.sigma_m > 0.0
+    if let Some((radius, sigma)) = priors.radius_m
+        && radius.is_finite()
+        && sigma > 0.0
     {
-        config.radius_prior_m = m.radius_m;
-        config.radius_prior_sigma_m = m.sigma_m;
-        if let Some((taper, sigma)) = m.taper
-            && taper.is_finite()
-            && sigma > 0.0
-        {
-            config.taper_prior = taper;
-            config.taper_prior_sigma = sigma;
-        }
+        config.radius_prior_m = radius;
+        config.radius_prior_sigma_m = sigma;
+    }
+    if let Some((taper, sigma)) = priors.taper
+        && taper.is_finite()
+        && sigma > 0.0
+    {
+        config.taper_prior = taper;
+        config.taper_prior_sigma = sigma;
     }
     let config = &config;
     let usable: Vec<FitPoint> = points
@@ -454,7 +447,6 @@ fn iterate(
         taper: state.k,
         s_range_m,
         residual_sigma_m: sigma,
-        inliers,
         ground_contact: ground.is_some(),
         covariance,
         basis,

@@ -33,9 +33,7 @@ use std::sync::OnceLock;
 use loggrip_common::graspable::{Grapple, WORLD_UP, frustum_centroid_from_small_end_m};
 use nalgebra::{Isometry3, Matrix3, Point3, Unit, Vector3, Vector6};
 
-use super::cone_fit::{
-    ConeFit, ConeFitConfig, ConeFitError, FitPoint, RadiusMeasurement, fit_cone_with,
-};
+use super::cone_fit::{ConeFit, ConeFitConfig, ConeFitError, FitPoint, ShapePriors, fit_cone_with};
 use super::ground::{GroundConfig, SplitMix, fit_plane};
 use super::{GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipReason};
 use crate::cloud::DepthCloud;
@@ -206,46 +204,49 @@ struct TrackModel {
 const SILHOUETTES: usize = 40;
 
 impl TrackModel {
-    /// The radius from the silhouettes seen (a high quantile, because an occluded silhouette is
-    /// narrower, never wider, than the log) and the taper along `axis`: its sign from the
-    /// silhouettes, its size from `nominal_taper` when given (else as measured). Also the
-    /// probability that the sign is wrong.
-    fn silhouette_radius(
+    /// The priors for the next fit, and the probability that the taper's sign is wrong.
+    /// - Radius: from the silhouettes seen, a high quantile (an occluded silhouette is narrower,
+    ///   never wider, than the log).
+    /// - Taper along `axis`: its sign from the silhouettes' two halves, its size from
+    ///   `nominal_taper` when given (else as measured). Before the silhouettes give a sign, the
+    ///   nominal size with the last fit's sign, in doubt: the fit's own taper is steepened by
+    ///   the end faces and the lower edges cut at the ground.
+    fn shape_priors(
         &self,
         axis: &Vector3<f64>,
         nominal_taper: Option<[f64; 2]>,
-    ) -> Option<(RadiusMeasurement, f64)> {
-        if self.silhouette_radii_m.len() < 3 {
-            return None;
-        }
-        let mut r: Vec<f64> = self.silhouette_radii_m.iter().copied().collect();
-        r.sort_by(f64::total_cmp);
-        let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
+    ) -> (ShapePriors, f64) {
+        let mut priors = ShapePriors::default();
         let mut p_wrong = 0.5;
-        let taper = (self.silhouette_tapers.len() >= 3).then(|| {
-            let mut t: Vec<f64> = self.silhouette_tapers.iter().copied().collect();
-            t.sort_by(f64::total_cmp);
-            let median = t[t.len() / 2];
-            let n = t.len() as f64;
-            let mean = t.iter().sum::<f64>() / n;
-            let sd = (t.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
-            // Standard error of a median: 1.25 sd / sqrt(n).
-            let se = (1.2533 * sd / n.sqrt()).max(1e-6);
-            p_wrong = normal_cdf(-median.abs() / se);
-            let along = median * canonical_sign(axis);
-            match nominal_taper {
-                Some([size, sigma]) => (along.signum() * size, sigma),
-                None => (along, 0.004),
+        if self.silhouette_radii_m.len() >= 3 {
+            let mut r: Vec<f64> = self.silhouette_radii_m.iter().copied().collect();
+            r.sort_by(f64::total_cmp);
+            let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
+            priors.radius_m = Some((r[at], 0.015));
+            if self.silhouette_tapers.len() >= 3 {
+                let mut t: Vec<f64> = self.silhouette_tapers.iter().copied().collect();
+                t.sort_by(f64::total_cmp);
+                let median = t[t.len() / 2];
+                let n = t.len() as f64;
+                let mean = t.iter().sum::<f64>() / n;
+                let sd = (t.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+                // Standard error of a median: 1.25 sd / sqrt(n).
+                let se = (1.2533 * sd / n.sqrt()).max(1e-6);
+                p_wrong = normal_cdf(-median.abs() / se);
+                let along = median * canonical_sign(axis);
+                priors.taper = Some(match nominal_taper {
+                    Some([size, sigma]) => (along.signum() * size, sigma),
+                    None => (along, 0.004),
+                });
             }
-        });
-        Some((
-            RadiusMeasurement {
-                radius_m: r[at],
-                sigma_m: 0.015,
-                taper,
-            },
-            p_wrong,
-        ))
+        }
+        if priors.taper.is_none()
+            && let (Some([size, sigma]), Some(previous)) = (nominal_taper, &self.fit)
+        {
+            priors.taper = Some((previous.taper.signum() * size, sigma));
+            p_wrong = 0.3;
+        }
+        (priors, p_wrong)
     }
 }
 
@@ -676,35 +677,13 @@ impl GripEstimator for FusedEstimator {
                 / fit_points.len().max(1) as f64;
             let towards = centroid - camera_in_world.coords;
             let start_axis = model.fit.map_or(Vector3::x(), |f| f.axis.into_inner());
-            let mut silhouette = model.silhouette_radius(&start_axis, config.nominal_taper);
-            // No taper from the silhouettes yet: the nominal size with the last fit's sign, in
-            // doubt (the fit's own taper is steepened by the end faces and cut lower edges).
-            if let (Some([size, sigma]), Some(previous)) = (config.nominal_taper, model.fit) {
-                match &mut silhouette {
-                    Some((m, p)) if m.taper.is_none() => {
-                        m.taper = Some((previous.taper.signum() * size, sigma));
-                        *p = 0.3;
-                    }
-                    None => {
-                        silhouette = Some((
-                            RadiusMeasurement {
-                                radius_m: config.cone.radius_prior_m,
-                                sigma_m: config.cone.radius_prior_sigma_m,
-                                taper: Some((previous.taper.signum() * size, sigma)),
-                            },
-                            0.3,
-                        ));
-                    }
-                    Some(_) => {}
-                }
-            }
-            let taper_p_wrong = silhouette.map_or(0.5, |(_, p)| p);
+            let (priors, taper_p_wrong) = model.shape_priors(&start_axis, config.nominal_taper);
             let fit = match fit_cone_with(
                 &fit_points,
                 model.fit.as_ref(),
                 &towards,
                 ground.as_ref(),
-                silhouette.map(|(m, _)| m),
+                priors,
                 &config.cone,
             ) {
                 Ok(fit) => fit,

@@ -7,6 +7,8 @@
 
 use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
 
+use crate::sim::geometry::mix64;
+
 /// A plane `normal · p = offset_m`, normal pointing up.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GroundPlane {
@@ -59,11 +61,9 @@ pub(crate) struct SplitMix(pub(crate) u64);
 
 impl SplitMix {
     pub(crate) fn next_u64(&mut self) -> u64 {
+        let out = mix64(self.0);
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        out
     }
 
     /// Uniform in `0..n` (`n > 0`).
