@@ -4,16 +4,29 @@
 //! (release profile). Options after `--`: `--model FILE` (default models/logseg-v1.onnx),
 //! `--ort-library FILE` (else `ORT_DYLIB_PATH`), `--frames N` (default 40, spread over the sparse
 //! drive, one warm-up frame first), `--threads T` (intra-op threads; default 0 = the backend's),
-//! `--scenario NAME`. One backend per process: run it once per backend.
+//! `--scenario NAME`, `--suppression mask|box` (default mask, the edge's). One backend per
+//! process: run it once per backend.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
-use loggrip_edge::segment::onnx::{Backend, DecodeConfig, OnnxSegmenter};
+use loggrip_edge::segment::onnx::{Backend, DecodeConfig, OnnxSegmenter, Suppression};
 use loggrip_edge::sim::{Scenario, SimSource, SourceOptions};
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// `--suppression mask|box` (default mask); exits on anything else.
+fn suppression(arg: Option<&str>) -> Suppression {
+    match arg.unwrap_or("mask") {
+        "mask" => Suppression::Mask,
+        "box" => Suppression::Box,
+        other => {
+            eprintln!("unknown suppression {other}: mask or box");
+            std::process::exit(2);
+        }
+    }
 }
 
 fn main() {
@@ -52,7 +65,12 @@ fn main() {
         eprintln!("unknown scenario {scenario_name}");
         std::process::exit(2);
     };
-    let mut seg = match OnnxSegmenter::load(&model, &backend, DecodeConfig::default(), threads) {
+    let suppression = suppression(value("--suppression").as_deref());
+    let config = DecodeConfig {
+        suppression,
+        ..DecodeConfig::default()
+    };
+    let mut seg = match OnnxSegmenter::load(&model, &backend, config, threads) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("onnx_infer: {e}");
@@ -62,7 +80,7 @@ fn main() {
     let layout = seg.layout();
     let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
     println!(
-        "onnx_infer: {} on {} ({}x{} input), {frames} frames of sim:{scenario_name}, threads {}, {cores} cores",
+        "onnx_infer: {} on {} ({}x{} input), {frames} frames of sim:{scenario_name}, threads {}, {suppression:?} suppression, {cores} cores",
         model.display(),
         seg.backend(),
         layout.input_w,

@@ -62,7 +62,8 @@ fn onnx_runtime_runs_the_tiny_model_to_the_golden_instances() {
     let found = seg.infer(img.as_raw(), w, h).unwrap();
     let golden: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tiny("golden.json")).unwrap()).unwrap();
-    let want = golden["instances"].as_array().unwrap();
+    // The default decoder suppresses by mask overlap.
+    let want = golden["instances_mask_suppression"].as_array().unwrap();
     assert_eq!(found.len(), want.len());
     for (f, w) in found.iter().zip(want) {
         assert!((f.score - w["score"].as_f64().unwrap() as f32).abs() < 1e-4);

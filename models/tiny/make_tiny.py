@@ -16,7 +16,8 @@ Writes, next to this file:
   is written independently in Rust and must agree).
 
 The reference decoder below follows models/README.md: letterbox (bilinear, grey 114 padding),
-best class, score >= 0.4, class-aware NMS at IoU 0.5, mask = sigmoid(coefficients x prototypes)
+best class, score >= 0.4, the best 300, class-aware NMS at IoU 0.5 (of the boxes: "instances"; of
+the masks on the prototype grid, cells with centres inside the box: "instances_mask_suppression"), mask = sigmoid(coefficients x prototypes)
 > 0.5 inside the box, sampled bilinearly at each frame pixel's centre.
 """
 
@@ -160,7 +161,16 @@ def iou(a, b):
     return inter / union if union > 0 else 0.0
 
 
-def decode(out0, out1, scale, pad_x, pad_y):
+def grid_mask(box, coef, protos):
+    """The candidate's mask on the prototype grid: cells with centres inside the box, logit > 0."""
+    logits = (coef[None, :] @ protos).reshape(PH, PW)
+    cx = (np.arange(PW, dtype=np.float32) + np.float32(0.5)) * np.float32(IN_W) / np.float32(PW)
+    cy = (np.arange(PH, dtype=np.float32) + np.float32(0.5)) * np.float32(IN_H) / np.float32(PH)
+    inside = (cx[None, :] >= box[0]) & (cx[None, :] < box[2]) & (cy[:, None] >= box[1]) & (cy[:, None] < box[3])
+    return (logits > 0) & inside
+
+
+def decode(out0, out1, scale, pad_x, pad_y, suppression="box"):
     rows = out0[0]
     found = []
     for i in range(rows.shape[1]):
@@ -172,12 +182,25 @@ def decode(out0, out1, scale, pad_x, pad_y):
         cx, cy, w, h = (float(x) for x in rows[0:4, i])
         found.append((score, cls, [cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], rows[4 + CLASSES :, i]))
     found.sort(key=lambda d: -d[0])
-    kept = []
-    for d in found:
-        if any(k[1] == d[1] and iou(k[2], d[2]) > 0.5 for k in kept):
-            continue
-        kept.append(d)
+    found = found[:300]
     protos = out1[0].reshape(COEF, -1)
+    kept = []
+    if suppression == "box":
+        for d in found:
+            if any(k[1] == d[1] and iou(k[2], d[2]) > 0.5 for k in kept):
+                continue
+            kept.append(d)
+    else:
+        masks = []
+        for d in found:
+            m = grid_mask(d[2], d[3], protos)
+            area = int(m.sum())
+            if area == 0:
+                continue
+            if any(k[1] == d[1] and (m & km).sum() / (area + km.sum() - (m & km).sum()) > 0.5 for k, km in zip(kept, masks)):
+                continue
+            kept.append(d)
+            masks.append(m)
     instances = []
     for score, cls, box, coef in kept:
         logits = (coef[None, :] @ protos).reshape(PH, PW)
@@ -220,6 +243,7 @@ def main():
     out0.astype("<f4").tofile(HERE / "output0.f32")
     out1.astype("<f4").tofile(HERE / "output1.f32")
     instances = decode(out0, out1, scale, pad_x, pad_y)
+    by_mask = decode(out0, out1, scale, pad_x, pad_y, suppression="mask")
     golden = {
         "onnxruntime": onnxruntime.__version__,
         "frame": [FRAME_W, FRAME_H],
@@ -229,9 +253,11 @@ def main():
         "output1_shape": list(out1.shape),
         "input_checksum": float(x.astype(np.float64).sum()),
         "instances": instances,
+        "instances_mask_suppression": by_mask,
     }
     (HERE / "golden.json").write_text(json.dumps(golden, indent=1) + "\n")
-    print(f"{len(instances)} instances:", [(d["class"], round(d["score"], 3), len(d["pixels"])) for d in instances])
+    for name, found in [("box", instances), ("mask", by_mask)]:
+        print(f"{name} suppression: {len(found)} instances:", [(d["class"], round(d["score"], 3), len(d["pixels"])) for d in found])
 
 
 if __name__ == "__main__":

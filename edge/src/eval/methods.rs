@@ -9,7 +9,7 @@ use crate::frame::Segmenter;
 use crate::grip::fused::{FusedConfig, FusedEstimator};
 use crate::grip::paper::{PaperConfig, PaperEstimator};
 use crate::grip::{GripEstimator, SelectionConfig};
-use crate::segment::onnx::{Backend, DecodeConfig, OnnxSegmenter};
+use crate::segment::onnx::{Backend, DecodeConfig, OnnxSegmenter, Suppression};
 use crate::segment::{DetectorErrorModel, OracleSegmenter};
 
 /// Every grip method, in report order.
@@ -51,6 +51,11 @@ pub struct SegmenterArgs {
     /// Inference threads of the ONNX model (0 = the backend's default).
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub onnx_threads: usize,
+
+    /// What the ONNX decoder's non-maximum suppression compares: `mask` (the candidates' masks,
+    /// so parallel logs of a pile stay apart) or `box` (the usual YOLO decoding).
+    #[arg(long, default_value = "mask", value_name = "KIND", value_parser = ["mask", "box"])]
+    pub suppression: String,
 }
 
 impl Default for SegmenterArgs {
@@ -62,6 +67,7 @@ impl Default for SegmenterArgs {
             ort_library: None,
             detect_score: 0.4,
             onnx_threads: 0,
+            suppression: "mask".into(),
         }
     }
 }
@@ -149,6 +155,11 @@ pub fn build_segmenter(
             };
             let config = DecodeConfig {
                 score_threshold: args.detect_score,
+                suppression: if args.suppression == "box" {
+                    Suppression::Box
+                } else {
+                    Suppression::Mask
+                },
                 ..DecodeConfig::default()
             };
             let segmenter = OnnxSegmenter::load(&args.model, &backend, config, args.onnx_threads)?;

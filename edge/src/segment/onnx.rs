@@ -8,7 +8,9 @@
 //! - `output1 = [1, 32, H/4, W/4]`: the mask prototypes.
 //!
 //! Decoding: best class and its score per candidate, score threshold (0.4 by default, the
-//! paper's finding), class-aware non-maximum suppression, then each kept box's mask =
+//! paper's finding), class-aware non-maximum suppression of the best 300 candidates (by the
+//! overlap of their masks on the prototype grid by default, so parallel logs of a pile whose
+//! boxes nearly coincide both survive; by box overlap on request), then each kept box's mask =
 //! sigmoid(coefficients x prototypes), cropped to its box and sampled back to the frame's
 //! pixels. Every class counts as a log (a log model has one class).
 //!
@@ -57,13 +59,27 @@ impl Backend {
     }
 }
 
+/// What non-maximum suppression compares.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Suppression {
+    /// The candidates' masks on the prototype grid, each cut to its box: two parallel logs of a
+    /// pile, whose boxes overlap almost entirely, keep one instance each.
+    Mask,
+    /// The candidates' boxes (what YOLO exports' usual decoders do).
+    Box,
+}
+
 /// Decoding thresholds.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DecodeConfig {
     /// Lowest class score kept (the paper: a threshold of 0.4 removes its worst false positives).
     pub score_threshold: f32,
-    /// Boxes of one class overlapping a better one by more than this IoU are dropped.
+    /// What the suppression compares.
+    pub suppression: Suppression,
+    /// Candidates of one class overlapping a better one by more than this IoU are dropped.
     pub iou_threshold: f32,
+    /// Only this many candidates (best first) enter the suppression.
+    pub max_candidates: usize,
     /// Mask probability above which a pixel belongs to the instance.
     pub mask_threshold: f32,
     /// At most this many instances per frame (best first).
@@ -74,7 +90,9 @@ impl Default for DecodeConfig {
     fn default() -> Self {
         Self {
             score_threshold: 0.4,
+            suppression: Suppression::Mask,
             iou_threshold: 0.5,
+            max_candidates: 300,
             mask_threshold: 0.5,
             max_instances: 100,
         }
@@ -288,14 +306,170 @@ fn iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
     if union > 0.0 { inter / union } else { 0.0 }
 }
 
-/// The boxes of `output0` (`[4 + classes + 32, n]`, row-major) above the score threshold, after
-/// class-aware non-maximum suppression, best first.
+/// The kept candidates of `output0` (`[4 + classes + 32, n]`, row-major): above the score
+/// threshold, the best `max_candidates`, after class-aware non-maximum suppression as
+/// `config.suppression` says (masks compared on `protos`, the grid of an input of `input_w x
+/// input_h` pixels), best first.
+pub fn decode(
+    output0: &[f32],
+    classes: usize,
+    n: usize,
+    protos: Protos<'_>,
+    (input_w, input_h): (usize, usize),
+    config: &DecodeConfig,
+) -> Vec<Detection> {
+    match config.suppression {
+        Suppression::Box => decode_boxes(output0, classes, n, config),
+        Suppression::Mask => {
+            let found = candidates(output0, classes, n, config);
+            suppress_by_mask(found, protos, input_w, input_h, config)
+        }
+    }
+}
+
+/// [`decode`] with box suppression, whatever `config.suppression` says.
 pub fn decode_boxes(
     output0: &[f32],
     classes: usize,
     n: usize,
     config: &DecodeConfig,
 ) -> Vec<Detection> {
+    let mut kept: Vec<Detection> = Vec::new();
+    for d in candidates(output0, classes, n, config) {
+        if kept.len() == config.max_instances {
+            break;
+        }
+        if kept
+            .iter()
+            .any(|k| k.class == d.class && iou(&k.box_in, &d.box_in) > config.iou_threshold)
+        {
+            continue;
+        }
+        kept.push(d);
+    }
+    kept
+}
+
+/// A candidate's mask on the prototype grid: the cells whose centres lie inside its box and
+/// whose logit is above the threshold, as a bitmap over the box's cells.
+struct GridMask {
+    x0: usize,
+    y0: usize,
+    x1: usize,
+    y1: usize,
+    on: Vec<bool>,
+    area: usize,
+}
+
+impl GridMask {
+    fn new(
+        det: &Detection,
+        protos: Protos<'_>,
+        (input_w, input_h): (usize, usize),
+        logit_threshold: f32,
+    ) -> Self {
+        let (mh, mw) = (protos.height, protos.width);
+        // Cell g's centre, input pixels; the cells with centres in [lo, hi).
+        let centre =
+            |g: usize, cells: usize, size: usize| ((g as f32 + 0.5) * size as f32) / cells as f32;
+        let range = |lo: f32, hi: f32, cells: usize, size: usize| {
+            let a = (0..cells)
+                .find(|&g| centre(g, cells, size) >= lo)
+                .unwrap_or(cells);
+            let b = (a..cells)
+                .find(|&g| centre(g, cells, size) >= hi)
+                .unwrap_or(cells);
+            (a, b)
+        };
+        let (x0, x1) = range(det.box_in[0], det.box_in[2], mw, input_w);
+        let (y0, y1) = range(det.box_in[1], det.box_in[3], mh, input_h);
+        let (w, h) = (x1 - x0, y1 - y0);
+        let mut logits = vec![0.0f32; w * h];
+        let plane = mh * mw;
+        for (k, &coef) in det.coefficients.iter().enumerate() {
+            let p = &protos.values[k * plane..(k + 1) * plane];
+            for y in y0..y1 {
+                let src = &p[y * mw + x0..y * mw + x1];
+                for (d, s) in logits[(y - y0) * w..(y - y0 + 1) * w].iter_mut().zip(src) {
+                    *d += coef * s;
+                }
+            }
+        }
+        let on: Vec<bool> = logits.iter().map(|&l| l > logit_threshold).collect();
+        let area = on.iter().filter(|&&b| b).count();
+        Self {
+            x0,
+            y0,
+            x1,
+            y1,
+            on,
+            area,
+        }
+    }
+
+    fn get(&self, x: usize, y: usize) -> bool {
+        self.on[(y - self.y0) * (self.x1 - self.x0) + (x - self.x0)]
+    }
+
+    fn iou(&self, other: &Self) -> f32 {
+        let (x0, x1) = (self.x0.max(other.x0), self.x1.min(other.x1));
+        let (y0, y1) = (self.y0.max(other.y0), self.y1.min(other.y1));
+        let mut inter = 0usize;
+        for y in y0..y1 {
+            for x in x0..x1 {
+                inter += usize::from(self.get(x, y) && other.get(x, y));
+            }
+        }
+        let union = self.area + other.area - inter;
+        if union > 0 {
+            inter as f32 / union as f32
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Greedy suppression by mask IoU, best first; a candidate whose mask is empty on the grid is
+/// dropped.
+fn suppress_by_mask(
+    found: Vec<Detection>,
+    protos: Protos<'_>,
+    input_w: usize,
+    input_h: usize,
+    config: &DecodeConfig,
+) -> Vec<Detection> {
+    let (mh, mw) = (protos.height, protos.width);
+    if mh == 0
+        || mw == 0
+        || input_w == 0
+        || input_h == 0
+        || protos.values.len() < MASK_COEFFICIENTS * mh * mw
+    {
+        return Vec::new();
+    }
+    let t = config.mask_threshold.clamp(1e-6, 1.0 - 1e-6);
+    let logit_threshold = (t / (1.0 - t)).ln();
+    let mut kept: Vec<(Detection, GridMask)> = Vec::new();
+    for d in found {
+        if kept.len() == config.max_instances {
+            break;
+        }
+        let mask = GridMask::new(&d, protos, (input_w, input_h), logit_threshold);
+        if mask.area == 0
+            || kept
+                .iter()
+                .any(|(k, m)| k.class == d.class && m.iou(&mask) > config.iou_threshold)
+        {
+            continue;
+        }
+        kept.push((d, mask));
+    }
+    kept.into_iter().map(|(d, _)| d).collect()
+}
+
+/// The candidates above the score threshold with finite, positive boxes, best first, at most
+/// `config.max_candidates`.
+fn candidates(output0: &[f32], classes: usize, n: usize, config: &DecodeConfig) -> Vec<Detection> {
     let rows = 4 + classes + MASK_COEFFICIENTS;
     if classes == 0 || output0.len() < rows * n {
         return Vec::new();
@@ -335,20 +509,8 @@ pub fn decode_boxes(
         });
     }
     found.sort_by(|a, b| b.score.total_cmp(&a.score));
-    let mut kept: Vec<Detection> = Vec::new();
-    for d in found {
-        if kept.len() == config.max_instances {
-            break;
-        }
-        if kept
-            .iter()
-            .any(|k| k.class == d.class && iou(&k.box_in, &d.box_in) > config.iou_threshold)
-        {
-            continue;
-        }
-        kept.push(d);
-    }
-    kept
+    found.truncate(config.max_candidates);
+    found
 }
 
 /// The mask prototypes, `[32, height, width]` row-major.
@@ -577,12 +739,12 @@ impl OnnxSegmenter {
         let t2 = std::time::Instant::now();
         let n = shape0[2] as usize;
         let (mh, mw) = (shape1[2] as usize, shape1[3] as usize);
-        let detections = decode_boxes(out0, classes, n, &self.config);
         let protos = Protos {
             values: out1,
             height: mh,
             width: mw,
         };
+        let detections = decode(out0, classes, n, protos, (input_w, input_h), &self.config);
         let threshold = self.config.mask_threshold;
         let found = detections
             .iter()
@@ -729,10 +891,11 @@ pub(crate) mod tests {
         }
     }
 
-    /// The instances match the golden ones: same count, order, class-free score and box
-    /// (via the score), masks with IoU >= 0.99 (float rounding may flip a pixel at the edge).
-    pub(crate) fn assert_matches_golden(found: &[Instance], golden: &Golden) {
-        let want = golden.json["instances"].as_array().unwrap();
+    /// The instances match the golden ones of `key` (`instances`: box suppression,
+    /// `instances_mask_suppression`: mask suppression): same count, order, class-free score and
+    /// box (via the score), masks with IoU >= 0.99 (float rounding may flip a pixel at the edge).
+    pub(crate) fn assert_matches_golden(found: &[Instance], golden: &Golden, key: &str) {
+        let want = golden.json[key].as_array().unwrap();
         assert_eq!(found.len(), want.len(), "instances: {found:?}");
         for (f, w) in found.iter().zip(want) {
             let score = w["score"].as_f64().unwrap() as f32;
@@ -796,11 +959,127 @@ pub(crate) mod tests {
             .iter()
             .filter_map(|d| instance_mask(d, protos(&out1), &lb, g.width, g.height, 0.5))
             .collect();
-        assert_matches_golden(&instances, &g);
+        assert_matches_golden(&instances, &g, "instances");
         // Masks stay inside the frame and their boxes.
         for i in &instances {
             assert!(i.pixels.iter().all(|&p| (p as usize) < g.width * g.height));
         }
+    }
+
+    /// `output0` of one class for the given candidates (box, score, coefficients).
+    fn output0(cands: &[([f32; 4], f32, [f32; MASK_COEFFICIENTS])]) -> Vec<f32> {
+        let n = cands.len();
+        let mut out = vec![0.0; (5 + MASK_COEFFICIENTS) * n];
+        for (i, (b, score, coef)) in cands.iter().enumerate() {
+            let row = [
+                f32::midpoint(b[0], b[2]),
+                f32::midpoint(b[1], b[3]),
+                b[2] - b[0],
+                b[3] - b[1],
+                *score,
+            ];
+            for (r, v) in row.iter().chain(coef.iter()).enumerate() {
+                out[r * n + i] = *v;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn mask_suppression_keeps_parallel_logs_that_box_suppression_merges() {
+        // Prototypes on the 24 x 16 grid of a 96 x 64 input: plane 0 is a diagonal band, plane
+        // 1 the parallel band beside it, plane 2 the first band again (a duplicate).
+        let (mw, mh) = (24, 16);
+        let mut values = vec![-1.0f32; MASK_COEFFICIENTS * mw * mh];
+        for y in 0..mh {
+            for x in 0..mw {
+                let d = x as i32 - y as i32;
+                if (0..3).contains(&d) {
+                    values[y * mw + x] = 1.0;
+                    values[2 * mw * mh + y * mw + x] = 1.0;
+                }
+                if (4..7).contains(&d) {
+                    values[mw * mh + y * mw + x] = 1.0;
+                }
+            }
+        }
+        let protos = Protos {
+            values: &values,
+            height: mh,
+            width: mw,
+        };
+        let plane = |k: usize| {
+            let mut c = [0.0; MASK_COEFFICIENTS];
+            c[k] = 1.0;
+            c
+        };
+        let whole = [0.0, 0.0, 96.0, 64.0];
+        let shifted = [4.0, 0.0, 96.0, 64.0];
+        let out0 = output0(&[
+            (whole, 0.9, plane(0)),
+            (shifted, 0.8, plane(1)),
+            (whole, 0.7, plane(2)),
+            // All-negative logits: an empty mask, dropped.
+            (whole, 0.6, plane(3)),
+        ]);
+        let config = DecodeConfig::default();
+        assert_eq!(config.suppression, Suppression::Mask);
+        let by_mask = decode(&out0, 1, 4, protos, (96, 64), &config);
+        let scores: Vec<f32> = by_mask.iter().map(|d| d.score).collect();
+        assert_eq!(scores, [0.9, 0.8], "{by_mask:?}");
+        let by_box = decode(
+            &out0,
+            1,
+            4,
+            protos,
+            (96, 64),
+            &DecodeConfig {
+                suppression: Suppression::Box,
+                ..config
+            },
+        );
+        let scores: Vec<f32> = by_box.iter().map(|d| d.score).collect();
+        assert_eq!(scores, [0.9], "{by_box:?}");
+        // Only the best `max_candidates` enter: with one, the rest is gone.
+        let one = DecodeConfig {
+            max_candidates: 1,
+            ..config
+        };
+        assert_eq!(decode(&out0, 1, 4, protos, (96, 64), &one).len(), 1);
+        // Prototypes too short for the grid: nothing, no panic.
+        let short = Protos {
+            values: &values[..100],
+            height: mh,
+            width: mw,
+        };
+        assert!(decode(&out0, 1, 4, short, (96, 64), &config).is_empty());
+    }
+
+    #[test]
+    fn mask_suppression_matches_the_golden_outputs() {
+        let g = golden();
+        let out0 = floats("output0.f32");
+        let out1 = floats("output1.f32");
+        let lb = Letterbox::new(g.width, g.height, 96, 64);
+        let dets = decode(
+            &out0,
+            2,
+            8,
+            protos(&out1),
+            (96, 64),
+            &DecodeConfig::default(),
+        );
+        let instances: Vec<Instance> = dets
+            .iter()
+            .filter_map(|d| instance_mask(d, protos(&out1), &lb, g.width, g.height, 0.5))
+            .collect();
+        // The box that box suppression removes (its class's best box overlaps it) has a mask of
+        // its own and stays.
+        assert_eq!(
+            instances.len(),
+            g.json["instances"].as_array().unwrap().len() + 1
+        );
+        assert_matches_golden(&instances, &g, "instances_mask_suppression");
     }
 
     #[test]
@@ -849,7 +1128,7 @@ pub(crate) mod tests {
             }
         );
         let found = seg.infer(&g.rgb, g.width, g.height).unwrap();
-        assert_matches_golden(&found, &g);
+        assert_matches_golden(&found, &g, "instances_mask_suppression");
     }
 
     #[test]
