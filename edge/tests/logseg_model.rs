@@ -1,8 +1,8 @@
 //! The shipped model (`models/logseg-v1.onnx`, tract backend) finds the logs of fixed simulator
 //! frames: each log of at least 1500 pixels gets the best IoU of any predicted mask with it. At
-//! commit time the model matched 47 % of these 34 logs at IoU 0.5, mean best IoU 0.42 (a weak
-//! model: models/train/README.md). The bounds sit under that, far above what a broken decoder,
-//! letterbox or model file gives (close to 0).
+//! commit time the model matched 65 % of these 34 logs at IoU 0.5, mean best IoU 0.57 (the first
+//! model, at 320x192: 47 % and 0.42; models/train/README.md). The bounds sit under that, far
+//! above what a broken decoder, letterbox or model file gives (close to 0).
 
 use std::path::Path;
 
@@ -71,5 +71,5 @@ fn the_shipped_model_finds_the_logs_of_simulator_frames() {
 }
 
 /// Share of the logs matched at IoU >= 0.5, and their mean best IoU: the lower bounds.
-const MATCHED_AT_HALF: f64 = 0.35;
-const MEAN_IOU: f64 = 0.3;
+const MATCHED_AT_HALF: f64 = 0.55;
+const MEAN_IOU: f64 = 0.45;

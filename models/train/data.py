@@ -2,13 +2,14 @@
 `loggrip-edge sim export`, cached as arrays at 640x360.
 
     python3 models/train/data.py --out /tmp/logseg-data [--train-scenes 160] [--test-scenes 30]
+        [--extra-train-scenes 80] [--train-frames-per-scene 12]
 
 Each scene is a scenario file (docs/simulator.md, "Scenario files") drawn from a seeded RNG:
 one of the three field layouts (sparse row, dense pile, unorganized random logs, with their log
 count, spacing and sizes varied), camera height, tilt and side, sun direction and strength,
 ground relief and surface (soil or forest floor), road or none, standing tree count. A scene
-gives a few frames spread over its whole drive. Training scenes use seeds from 1000, held-out
-test scenes seeds from 900000 (other placements, sizes, textures and light), and the three
+gives a few frames spread over its whole drive (12 for training, 8 for testing). Training
+scenes use seeds from 1000 and 5000, held-out test scenes seeds from 900000 (other placements, sizes, textures and light), and the three
 field scenarios themselves are exported as their own sets (`sparse`, `dense`, `unorganized`,
 frames spread over each drive).
 
@@ -122,7 +123,14 @@ def main():
     ap.add_argument("--binary", default="target/release/loggrip-edge")
     ap.add_argument("--train-scenes", type=int, default=160)
     ap.add_argument("--test-scenes", type=int, default=30)
-    ap.add_argument("--frames-per-scene", type=int, default=8)
+    ap.add_argument(
+        "--extra-train-scenes",
+        type=int,
+        default=80,
+        help="training scenes drawn after the test scenes (seeds from 5000), so the test set stays the same",
+    )
+    ap.add_argument("--frames-per-scene", type=int, default=8, help="frames of a test scene")
+    ap.add_argument("--train-frames-per-scene", type=int, default=12)
     ap.add_argument("--field-frames", type=int, default=40)
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args()
@@ -130,23 +138,26 @@ def main():
     scenes = args.out / "scenes"
     scenes.mkdir(exist_ok=True)
     rng = np.random.default_rng(args.seed)
-    sets = {
-        "train": [(f"train-{i:04d}", 1000 + i) for i in range(args.train_scenes)],
-        "test": [(f"test-{i:04d}", 900000 + i) for i in range(args.test_scenes)],
-    }
-    for set_name, items in sets.items():
-        rgbs, masks = [], []
-        for k, (name, seed) in enumerate(items):
-            path = scenes / f"{name}.toml"
-            path.write_text(scene_toml(rng, name, seed, args.frames_per_scene))
-            with tempfile.TemporaryDirectory() as tmp:
-                export(args.binary, path, tmp, args.frames_per_scene)
-                r, m = load_recording(pathlib.Path(tmp))
-            rgbs += r
-            masks += m
-            print(f"\r{set_name}: scene {k + 1}/{len(items)}, {len(rgbs)} frames", end="", file=sys.stderr, flush=True)
-        print(file=sys.stderr)
+    # The order of the draws fixes each scene: training scenes, then the test scenes, then the
+    # extra training scenes (the test set does not change with --extra-train-scenes).
+    tf, vf = args.train_frames_per_scene, args.frames_per_scene
+    draws = [("train", f"train-{i:04d}", 1000 + i, tf) for i in range(args.train_scenes)]
+    draws += [("test", f"test-{i:04d}", 900000 + i, vf) for i in range(args.test_scenes)]
+    draws += [("train", f"train-x{i:04d}", 5000 + i, tf) for i in range(args.extra_train_scenes)]
+    frames = {"train": ([], []), "test": ([], [])}
+    for k, (set_name, name, seed, n) in enumerate(draws):
+        path = scenes / f"{name}.toml"
+        path.write_text(scene_toml(rng, name, seed, n))
+        with tempfile.TemporaryDirectory() as tmp:
+            export(args.binary, path, tmp, n)
+            r, m = load_recording(pathlib.Path(tmp))
+        frames[set_name][0].extend(r)
+        frames[set_name][1].extend(m)
+        print(f"\rscene {k + 1}/{len(draws)} ({set_name})", end="", file=sys.stderr, flush=True)
+    print(file=sys.stderr)
+    for set_name, (rgbs, masks) in frames.items():
         np.savez(args.out / f"{set_name}.npz", rgb=np.stack(rgbs), mask=np.stack(masks))
+        print(f"{set_name}: {len(rgbs)} frames", file=sys.stderr)
     for base in ["sparse", "dense", "unorganized"]:
         path = scenes / f"field-{base}.toml"
         path.write_text(field_scenario(base, args.field_frames))
