@@ -17,6 +17,7 @@ pub mod grip;
 pub mod link;
 pub mod pipeline;
 pub mod recording;
+pub mod ros2;
 pub mod run;
 pub mod segment;
 pub mod sim;

@@ -495,22 +495,7 @@ impl RecordingSource {
             .collect();
         let instance_mask = match &files.mask {
             None => None,
-            Some(entry) => {
-                let list = self.dir.join("mask.txt");
-                let img = load_image(&list, entry, &k)?;
-                let DynamicImage::ImageLuma16(m) = img else {
-                    return Err(SourceError::Image {
-                        list,
-                        line: entry.line,
-                        image: entry.path.clone(),
-                        message: format!(
-                            "masks must be 16-bit single-channel PNGs, found {:?}",
-                            img.color()
-                        ),
-                    });
-                };
-                Some(m.into_raw())
-            }
+            Some(entry) => Some(load_mask(&self.dir.join("mask.txt"), entry, &k)?),
         };
         let has_truth = instance_mask.is_some() || files.true_pose.is_some();
         let truth = has_truth.then_some(FrameTruth {
@@ -559,6 +544,98 @@ impl FrameSource for RecordingSource {
     fn len_hint(&self) -> Option<u64> {
         Some(self.frames.len() as u64)
     }
+}
+
+/// The truth files of a recording directory without its images: what `eval` needs beside a
+/// source that carries no truth (an MCAP bag made from a recording). Each part is optional:
+/// `mask.txt` (instance masks), `truth_poses.txt` (true camera poses), `logs.json`.
+#[derive(Debug)]
+pub struct RecordingTruth {
+    dir: PathBuf,
+    masks: Option<Vec<ListEntry>>,
+    poses: Option<Vec<PoseEntry>>,
+    logs: Option<Vec<LogTruth>>,
+}
+
+impl RecordingTruth {
+    pub fn open(dir: &Path) -> Result<Self, SourceError> {
+        if !dir.is_dir() {
+            return Err(SourceError::MissingFile {
+                path: dir.to_owned(),
+            });
+        }
+        let logs_path = dir.join("logs.json");
+        let logs = if logs_path.exists() {
+            let text = std::fs::read_to_string(&logs_path).map_err(io_err(&logs_path))?;
+            let file: LogsFile = serde_json::from_str(&text).map_err(|e| SourceError::Parse {
+                path: logs_path.clone(),
+                line: e.line(),
+                message: e.to_string(),
+            })?;
+            Some(file.logs)
+        } else {
+            None
+        };
+        Ok(Self {
+            dir: dir.to_owned(),
+            masks: read_list(dir, "mask.txt", false)?,
+            poses: read_trajectory(&dir.join("truth_poses.txt"), false)?,
+            logs,
+        })
+    }
+
+    /// The logs of `logs.json`, when there is one.
+    pub fn logs(&self) -> Option<Vec<LogTruth>> {
+        self.logs.clone()
+    }
+
+    /// The truth of the frame stamped `stamp_s` (within 20 ms), `None` when there is none.
+    pub fn at(
+        &self,
+        stamp_s: f64,
+        k: &CameraIntrinsics,
+    ) -> Result<Option<FrameTruth>, SourceError> {
+        let mask = self
+            .masks
+            .as_deref()
+            .and_then(|m| nearest(m, stamp_s, |e| e.stamp_s));
+        let instance_mask = match mask {
+            Some(entry) => Some(load_mask(&self.dir.join("mask.txt"), entry, k)?),
+            None => None,
+        };
+        let world_from_camera = self
+            .poses
+            .as_deref()
+            .and_then(|p| nearest(p, stamp_s, |e| e.stamp_s))
+            .map(|p| p.pose);
+        Ok(
+            (instance_mask.is_some() || world_from_camera.is_some()).then_some(FrameTruth {
+                instance_mask,
+                world_from_camera,
+            }),
+        )
+    }
+}
+
+/// A 16-bit instance mask image of a list.
+fn load_mask(
+    list: &Path,
+    entry: &ListEntry,
+    k: &CameraIntrinsics,
+) -> Result<Vec<u16>, SourceError> {
+    let img = load_image(list, entry, k)?;
+    let DynamicImage::ImageLuma16(m) = img else {
+        return Err(SourceError::Image {
+            list: list.to_owned(),
+            line: entry.line,
+            image: entry.path.clone(),
+            message: format!(
+                "masks must be 16-bit single-channel PNGs, found {:?}",
+                img.color()
+            ),
+        });
+    };
+    Ok(m.into_raw())
 }
 
 /// The entry nearest `t` within the association window (`entries` sorted by time).

@@ -98,6 +98,17 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 500, value_name = "MS")]
     pub watchdog_ms: u64,
 
+    /// Also publish the grip candidates as ROS 2 messages on `rmw_zenoh` keys, for a ROS 2 crane
+    /// controller: `/loggrip/<machine>/candidates` (`geometry_msgs/PoseArray`, the proposed
+    /// first) and `/loggrip/<machine>/grip` (`geometry_msgs/PoseStamped`), frame `map`
+    /// (docs/ros2.md).
+    #[arg(long)]
+    pub ros2_out: bool,
+
+    /// The ROS domain id of `--ros2-out`.
+    #[arg(long, value_name = "ID", env = "ROS_DOMAIN_ID", default_value_t = 0)]
+    pub ros2_domain: u32,
+
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -311,6 +322,14 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
     let mut link = EdgeLink::declare(&session, keys.clone(), epoch)
         .await
         .context("declaring the edge's keys")?;
+    let mut ros2_out = if args.ros2_out {
+        Some(
+            crate::ros2::out::Ros2Out::declare(&session, args.ros2_domain, args.machine.as_str())
+                .await?,
+        )
+    } else {
+        None
+    };
     let command_key = keys.key(Channel::Command);
     let commands = session
         .declare_queryable(command_key.clone())
@@ -426,6 +445,9 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                         samples.grip.push(out.times.grip_ms as f32);
                         let effects = authority.update_candidates(&out.candidates, now);
                         link.detections(out.detections).await?;
+                        if let Some(ros2) = ros2_out.as_mut() {
+                            ros2.publish(&out.candidates).await?;
+                        }
                         link.candidates(out.candidates).await?;
                         if let Some(camera) = out.views.camera {
                             link.camera(camera).await?;

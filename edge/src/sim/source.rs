@@ -45,7 +45,8 @@ pub trait FrameSource: Send {
 pub enum SourceError {
     #[error(
         "unknown source `{spec}`: expected sim:sparse, sim:dense, sim:unorganized, sim:FILE.toml, \
-         sim:FILE.json or a recording directory"
+         sim:FILE.json, mcap:FILE (a ROS 2 bag), ros2: (live ROS 2 topics over Zenoh) or a \
+         recording directory"
     )]
     UnknownSpec { spec: String },
     #[error(transparent)]
@@ -86,6 +87,11 @@ pub enum SourceError {
     },
     #[error("{}: {detail}", dir.display())]
     NoFrames { dir: PathBuf, detail: String },
+    #[error("source `{spec}`: {detail}")]
+    BadSpec { spec: String, detail: String },
+    /// A message stream (an MCAP bag, ROS 2 topics) could not be read or assembled into frames.
+    #[error("{}: {detail}", path.display())]
+    Stream { path: PathBuf, detail: String },
 }
 
 /// Options for [`open_source`] and [`SimSource::new`]; `None` = the scenario's own value.
@@ -106,6 +112,17 @@ pub fn open_source(
     spec: &str,
     options: &SourceOptions,
 ) -> Result<Box<dyn FrameSource>, SourceError> {
+    if let Some(text) = spec.strip_prefix("mcap:") {
+        let ros2 = crate::ros2::spec::Ros2Spec::parse(spec, text, true)?;
+        let file = ros2.file.clone().unwrap_or_default();
+        let source =
+            crate::ros2::bag::McapSource::open(&file, ros2.assemble, ros2.truth.as_deref())?;
+        return Ok(Box::new(source));
+    }
+    if let Some(text) = spec.strip_prefix("ros2:") {
+        let ros2 = crate::ros2::spec::Ros2Spec::parse(spec, text, false)?;
+        return Ok(Box::new(crate::ros2::live::Ros2Source::open(&ros2)?));
+    }
     if let Some(name) = spec.strip_prefix("sim:") {
         let scenario = Scenario::load(name)?;
         return Ok(Box::new(SimSource::new(scenario, options)));
