@@ -213,9 +213,18 @@ impl FrameSource for McapSource {
                 }
                 return Some(Ok(frame));
             }
-            let message = match self.messages.next_message()? {
-                Ok(m) => m,
-                Err(e) => return Some(Err(e)),
+            let message = match self.messages.next_message() {
+                Some(Ok(m)) => m,
+                Some(Err(e)) => return Some(Err(e)),
+                None => {
+                    // The end of the bag: what was read, used and dropped, once.
+                    tracing::info!(
+                        "{}: end of the bag; {}",
+                        self.messages.path.display(),
+                        serde_json::to_string(&self.assembler.stats()).unwrap_or_default()
+                    );
+                    return None;
+                }
             };
             if let Err(e) =
                 self.assembler

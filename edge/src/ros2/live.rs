@@ -28,6 +28,8 @@ pub const CAMERA_INFO_TYPE: &str = "sensor_msgs::msg::dds_::CameraInfo_";
 
 /// Messages waiting for the pipeline, at most.
 const QUEUE: usize = 64;
+/// The source logs what it received and dropped every this many frames.
+const REPORT_EVERY: u64 = 150;
 /// With no message for this long, `next_frame` reports it (and goes on waiting).
 const SILENCE: Duration = Duration::from_secs(5);
 
@@ -59,6 +61,7 @@ pub struct Ros2Source {
     dropped: Arc<AtomicU64>,
     assembler: Assembler,
     intrinsics: CameraIntrinsics,
+    frames: u64,
 }
 
 impl Ros2Source {
@@ -137,12 +140,24 @@ impl Ros2Source {
             dropped,
             assembler,
             intrinsics,
+            frames: 0,
         })
     }
 
-    /// What was received and dropped so far; `queue_dropped`: messages lost to a full queue.
+    /// What was received and dropped so far, and the messages lost to a full queue.
     pub fn stats(&self) -> (AssembleStats, u64) {
         (self.assembler.stats(), self.dropped.load(Ordering::Relaxed))
+    }
+
+    /// Logs [`Self::stats`] (every [`REPORT_EVERY`] frames, and at the end).
+    fn report(&self) {
+        let (stats, queue_dropped) = self.stats();
+        tracing::info!(
+            "{}: {} frames; queue dropped {queue_dropped}; {}",
+            self.label.display(),
+            self.frames,
+            serde_json::to_string(&stats).unwrap_or_default()
+        );
     }
 }
 
@@ -154,6 +169,10 @@ impl FrameSource for Ros2Source {
     fn next_frame(&mut self) -> Option<Result<Frame, SourceError>> {
         loop {
             if let Some(frame) = self.assembler.next_frame() {
+                self.frames += 1;
+                if self.frames.is_multiple_of(REPORT_EVERY) {
+                    self.report();
+                }
                 return Some(frame.map_err(|e| SourceError::Stream {
                     path: self.label.clone(),
                     detail: e.to_string(),
@@ -175,7 +194,10 @@ impl FrameSource for Ros2Source {
                         ),
                     }));
                 }
-                Err(RecvTimeoutError::Disconnected) => return None,
+                Err(RecvTimeoutError::Disconnected) => {
+                    self.report();
+                    return None;
+                }
             }
         }
     }
