@@ -380,18 +380,7 @@ impl RecordingSource {
         let poses = read_trajectory(&dir.join("groundtruth.txt"), true)?.unwrap_or_default();
         let masks = read_list(dir, "mask.txt", false)?;
         let true_poses = read_trajectory(&dir.join("truth_poses.txt"), false)?;
-        let logs_path = dir.join("logs.json");
-        let logs = if logs_path.exists() {
-            let text = std::fs::read_to_string(&logs_path).map_err(io_err(&logs_path))?;
-            let file: LogsFile = serde_json::from_str(&text).map_err(|e| SourceError::Parse {
-                path: logs_path.clone(),
-                line: e.line(),
-                message: e.to_string(),
-            })?;
-            Some(file.logs)
-        } else {
-            None
-        };
+        let logs = read_logs(&dir.join("logs.json"))?;
         let mut frames = Vec::with_capacity(rgb.len());
         let mut skipped = 0;
         for entry in &rgb {
@@ -564,18 +553,7 @@ impl RecordingTruth {
                 path: dir.to_owned(),
             });
         }
-        let logs_path = dir.join("logs.json");
-        let logs = if logs_path.exists() {
-            let text = std::fs::read_to_string(&logs_path).map_err(io_err(&logs_path))?;
-            let file: LogsFile = serde_json::from_str(&text).map_err(|e| SourceError::Parse {
-                path: logs_path.clone(),
-                line: e.line(),
-                message: e.to_string(),
-            })?;
-            Some(file.logs)
-        } else {
-            None
-        };
+        let logs = read_logs(&dir.join("logs.json"))?;
         Ok(Self {
             dir: dir.to_owned(),
             masks: read_list(dir, "mask.txt", false)?,
@@ -615,6 +593,20 @@ impl RecordingTruth {
             }),
         )
     }
+}
+
+/// The logs of a `logs.json`, `None` when the file does not exist.
+fn read_logs(path: &Path) -> Result<Option<Vec<LogTruth>>, SourceError> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    let file: LogsFile = serde_json::from_str(&text).map_err(|e| SourceError::Parse {
+        path: path.to_owned(),
+        line: e.line(),
+        message: e.to_string(),
+    })?;
+    Ok(Some(file.logs))
 }
 
 /// A 16-bit instance mask image of a list.

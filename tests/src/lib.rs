@@ -68,6 +68,17 @@ pub fn endpoint(port: u16) -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
+/// Starts `loggrip-operator router` listening on a free loopback port; returns it (killed on
+/// drop) and its endpoint, after giving it a moment to listen.
+pub fn router() -> (Proc, String) {
+    let ep = endpoint(free_port());
+    let mut cmd = Command::new(bin("loggrip-operator"));
+    cmd.args(["router", "--listen", &ep]);
+    let proc = Proc::spawn("loggrip-operator router", cmd);
+    std::thread::sleep(Duration::from_millis(800));
+    (proc, ep)
+}
+
 /// A child process that is killed when dropped.
 pub struct Proc {
     name: String,

@@ -21,18 +21,9 @@ use loggrip_common::protocol::{
     self, CandidateId, Envelope, Header, OperatorId, PROTOCOL_VERSION, Sender, SessionEpoch,
     TrackId, unix_now_ns,
 };
-use loggrip_tests::{Proc, bin, endpoint, free_port};
+use loggrip_tests::{Proc, bin, router};
 
 const SITE: &str = "it";
-
-fn router() -> (Proc, String) {
-    let ep = endpoint(free_port());
-    let mut cmd = std::process::Command::new(bin("loggrip-operator"));
-    cmd.args(["router", "--listen", &ep]);
-    let proc = Proc::spawn("loggrip-operator router", cmd);
-    std::thread::sleep(Duration::from_millis(800));
-    (proc, ep)
-}
 
 fn edge(machine: &str, router: &str, extra: &[&str]) -> Proc {
     let mut cmd = std::process::Command::new(bin("loggrip-edge"));

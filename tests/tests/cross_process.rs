@@ -7,7 +7,7 @@ use std::collections::BTreeSet;
 use std::process::Command;
 use std::time::Duration;
 
-use loggrip_tests::{Proc, bin, endpoint, free_port};
+use loggrip_tests::{Proc, bin, endpoint, free_port, router};
 
 fn watcher(args: &[&str]) -> Proc {
     let mut cmd = Command::new(bin("loggrip-operator"));
@@ -243,16 +243,6 @@ fn a_station_loads_every_log_of_the_sparse_experiment() {
     );
     assert_eq!(summary["commands_rejected"], 0, "{summary}\n{edge_log}");
     assert_eq!(summary["samples_refused"], 0, "{summary}");
-}
-
-/// Starts a router on a free port and returns it with its endpoint.
-fn router() -> (Proc, String) {
-    let port = free_port();
-    let mut cmd = Command::new(bin("loggrip-operator"));
-    cmd.args(["router", "--listen", &endpoint(port)]);
-    let proc = Proc::spawn("loggrip-operator router", cmd);
-    std::thread::sleep(Duration::from_millis(800));
-    (proc, endpoint(port))
 }
 
 /// Starts an edge on `sim:sparse` whose stderr lines arrive, with their arrival time, on the

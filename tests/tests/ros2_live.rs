@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use loggrip_tests::{Proc, bin, endpoint, free_port};
+use loggrip_tests::{Proc, bin, router};
 
 fn python_has_tools() -> bool {
     Command::new("python3")
@@ -69,12 +69,7 @@ fn the_edge_reads_live_ros2_topics_and_answers_in_ros2() {
         .unwrap();
     assert!(status.success());
 
-    let port = free_port();
-    let ep = endpoint(port);
-    let mut router = Command::new(bin("loggrip-operator"));
-    router.args(["router", "--listen", &ep]);
-    let _router = Proc::spawn("loggrip-operator router", router);
-    std::thread::sleep(Duration::from_millis(800));
+    let (_router, ep) = router();
 
     let mut ros = Command::new("python3");
     ros.arg(script("publish_bag.py"))

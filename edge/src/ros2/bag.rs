@@ -50,23 +50,16 @@ impl McapMessages {
         })
     }
 
-    fn error(&self, detail: impl std::fmt::Display) -> SourceError {
-        SourceError::Stream {
-            path: self.path.clone(),
-            detail: format!("MCAP: {detail}"),
-        }
-    }
-
     fn next_message(&mut self) -> Option<Result<McapMessage, SourceError>> {
         while !self.done {
             let event = match self.reader.next_event()? {
                 Ok(e) => e,
                 Err(e) => {
                     self.done = true;
-                    return Some(Err(self.error(e)));
+                    return Some(Err(stream_error(&self.path, e)));
                 }
             };
-            let (opcode, body) = match event {
+            let (opcode, data) = match event {
                 LinearReadEvent::ReadRequest(n) => {
                     let buf = self.reader.insert(n.max(1 << 16));
                     match self.file.read(buf) {
@@ -81,9 +74,10 @@ impl McapMessages {
                     }
                     continue;
                 }
-                LinearReadEvent::Record { data, opcode } => (opcode, data.to_vec()),
+                LinearReadEvent::Record { data, opcode } => (opcode, data),
             };
-            match mcap::parse_record(opcode, &body) {
+            // Parsed in place: a message's payload is copied once, into the message.
+            match mcap::parse_record(opcode, data) {
                 Ok(Record::Schema { header, .. }) => {
                     self.schemas.insert(header.id, header.name);
                 }
@@ -93,10 +87,13 @@ impl McapMessages {
                 }
                 Ok(Record::Message { header, data }) => {
                     let Some((topic, schema)) = self.channels.get(&header.channel_id) else {
-                        return Some(Err(self.error(format!(
-                            "message on channel {} before its channel record",
-                            header.channel_id
-                        ))));
+                        return Some(Err(stream_error(
+                            &self.path,
+                            format!(
+                                "message on channel {} before its channel record",
+                                header.channel_id
+                            ),
+                        )));
                     };
                     return Some(Ok(McapMessage {
                         topic: topic.clone(),
@@ -107,11 +104,19 @@ impl McapMessages {
                 Ok(_) => {}
                 Err(e) => {
                     self.done = true;
-                    return Some(Err(self.error(e)));
+                    return Some(Err(stream_error(&self.path, e)));
                 }
             }
         }
         None
+    }
+}
+
+/// An MCAP reading error of the file at `path`.
+fn stream_error(path: &Path, detail: impl std::fmt::Display) -> SourceError {
+    SourceError::Stream {
+        path: path.to_owned(),
+        detail: format!("MCAP: {detail}"),
     }
 }
 

@@ -98,39 +98,33 @@ impl<C, D, P: Clone> Synchroniser<C, D, P> {
 
     /// Adds a message; `false` when it was refused as out of order.
     pub fn push_colour(&mut self, stamp_ns: i64, c: C) -> bool {
-        let ok = self.accept(Stream::Colour, stamp_ns);
-        if ok {
-            if self.colour.len() == self.config.queue {
-                self.colour.pop_front();
-                self.stats.overflow += 1;
-            }
-            self.colour.push_back((stamp_ns, c));
-        }
-        ok
+        self.accept(Stream::Colour, stamp_ns)
+            && push_bounded(
+                &mut self.colour,
+                self.config.queue,
+                &mut self.stats,
+                (stamp_ns, c),
+            )
     }
 
     pub fn push_depth(&mut self, stamp_ns: i64, d: D) -> bool {
-        let ok = self.accept(Stream::Depth, stamp_ns);
-        if ok {
-            if self.depth.len() == self.config.queue {
-                self.depth.pop_front();
-                self.stats.overflow += 1;
-            }
-            self.depth.push_back((stamp_ns, d));
-        }
-        ok
+        self.accept(Stream::Depth, stamp_ns)
+            && push_bounded(
+                &mut self.depth,
+                self.config.queue,
+                &mut self.stats,
+                (stamp_ns, d),
+            )
     }
 
     pub fn push_pose(&mut self, stamp_ns: i64, p: P) -> bool {
-        let ok = self.accept(Stream::Pose, stamp_ns);
-        if ok {
-            if self.pose.len() == self.config.queue {
-                self.pose.pop_front();
-                self.stats.overflow += 1;
-            }
-            self.pose.push_back((stamp_ns, p));
-        }
-        ok
+        self.accept(Stream::Pose, stamp_ns)
+            && push_bounded(
+                &mut self.pose,
+                self.config.queue,
+                &mut self.stats,
+                (stamp_ns, p),
+            )
     }
 
     /// The next complete frame, oldest first, if one can be decided now.
@@ -187,6 +181,16 @@ impl<C, D, P: Clone> Synchroniser<C, D, P> {
             return Some((t, c, d, p));
         }
     }
+}
+
+/// Appends to a queue of at most `cap`, pushing the oldest out (counted); always `true`.
+fn push_bounded<T>(queue: &mut VecDeque<T>, cap: usize, stats: &mut SyncStats, item: T) -> bool {
+    if queue.len() == cap {
+        queue.pop_front();
+        stats.overflow += 1;
+    }
+    queue.push_back(item);
+    true
 }
 
 #[cfg(test)]
