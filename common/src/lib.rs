@@ -5,11 +5,14 @@
 //!   postcard.
 //! - [`graspable`]: the grapple's graspable range (the paper's eq. 1-11), pure geometry, so the
 //!   operator can draw and explain a verdict the edge computed.
+//! - [`auth`]: signed payloads (ed25519), the edge's allow-list of operator keys, key files.
 //! - [`cli`] (feature `cli`): the Zenoh session arguments every binary takes, as plain data.
 //!
-//! This crate knows no async runtime, no network and no files: everything here is a pure function
-//! of its inputs and can be tested, fuzzed and benchmarked as such.
+//! This crate knows no async runtime and no network, and reads no files but key files
+//! ([`auth::load_signing_key`], [`auth::load_operator_keys`]): everything else here is a pure
+//! function of its inputs and can be tested, fuzzed and benchmarked as such.
 
+pub mod auth;
 #[cfg(feature = "cli")]
 pub mod cli;
 pub mod graspable;

@@ -7,6 +7,7 @@
 //! The networked shell around them is thin: [`link`] publishes finished messages over Zenoh,
 //! [`run`] is the main loop.
 
+pub mod audit;
 pub mod cloud;
 pub mod control;
 pub mod crane;

@@ -6,6 +6,7 @@
 //! The loop owns no safety logic of its own: it only moves bytes between Zenoh, the authority
 //! and the crane.
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
@@ -16,6 +17,7 @@ use loggrip_common::protocol::edge_to_operator::{
 use loggrip_common::protocol::keys::{Channel, MachineKeys};
 use loggrip_common::protocol::{MachineId, SiteId, unix_now_ns};
 
+use crate::audit::EdgeAudit;
 use crate::control::{
     Authority, AuthorityConfig, Choices, CraneDirective, EdgeIdentity, Effects, GripResult,
 };
@@ -108,6 +110,22 @@ pub struct RunArgs {
     /// The ROS domain id of `--ros2-out`.
     #[arg(long, value_name = "ID", env = "ROS_DOMAIN_ID", default_value_t = 0)]
     pub ros2_domain: u32,
+
+    /// The operators who may command this machine: an allow-list file, one `<operator id>
+    /// <ed25519 public key, hex>` per line (`loggrip-operator keygen` prints the line). Every
+    /// command and heartbeat must then be signed by a listed key and name its operator; others
+    /// are refused as `NotAuthorized` before any other check. The file must not be writable by
+    /// group or others. Without it the edge accepts unsigned commands (development only: it
+    /// warns at start-up). docs/security.md.
+    #[arg(long, value_name = "FILE", env = "LOGGRIP_OPERATOR_KEYS")]
+    pub operator_keys: Option<PathBuf>,
+
+    /// Keep an audit log here: every command and its reply, every mode and control change,
+    /// grip and crane directive, hash-chained and synced before the edge acts
+    /// (`loggrip-operator audit verify FILE` checks it). An existing log is verified and
+    /// continued; a tampered one is refused. Created with mode 0600. docs/security.md.
+    #[arg(long, value_name = "FILE", env = "LOGGRIP_EDGE_AUDIT")]
+    pub audit: Option<PathBuf>,
 
     #[command(flatten)]
     pub zenoh: ZenohArgs,
@@ -288,8 +306,16 @@ fn check_rate(rate_hz: f64) -> anyhow::Result<()> {
 async fn carry_out(
     link: &mut EdgeLink,
     producer: &mut Producer,
+    audit: &mut EdgeAudit,
     effects: Effects,
 ) -> anyhow::Result<()> {
+    // Recorded (and synced) before anything is published or the crane is told.
+    for event in &effects.events {
+        audit.event(event);
+    }
+    for directive in &effects.crane {
+        audit.directive(directive);
+    }
     for event in effects.events {
         tracing::info!("event: {event:?}");
         if let EdgeEvent::ChoicesChanged {
@@ -311,10 +337,38 @@ async fn carry_out(
     Ok(())
 }
 
+/// Reads `--operator-keys`; without it, says loudly that commands are not authenticated.
+fn operator_allow_list(
+    path: Option<&std::path::Path>,
+) -> anyhow::Result<Option<loggrip_common::auth::OperatorKeys>> {
+    let Some(path) = path else {
+        tracing::warn!(
+            "no --operator-keys: unsigned commands are accepted (development only; \
+             docs/security.md)"
+        );
+        return Ok(None);
+    };
+    let keys = loggrip_common::auth::load_operator_keys(path)
+        .context("reading the operator allow-list (--operator-keys)")?;
+    if keys.is_empty() {
+        anyhow::bail!(
+            "{}: the operator allow-list is empty: nobody could command this machine",
+            path.display()
+        );
+    }
+    tracing::info!(
+        operators = %keys.operators().map(ToString::to_string).collect::<Vec<_>>().join(", "),
+        "commands must be signed by one of {} operator keys",
+        keys.len()
+    );
+    Ok(Some(keys))
+}
+
 /// Runs the edge until the frames are done or Ctrl-C.
 // One select loop over every input reads best in one place.
 #[allow(clippy::too_many_lines)]
 pub async fn run(args: RunArgs) -> anyhow::Result<()> {
+    let operator_keys = operator_allow_list(args.operator_keys.as_deref())?;
     let (mut producer, rate_hz) = open_producer(&args)?;
     let session = loggrip_net::open_session(&args.zenoh).await?;
     let keys = MachineKeys::new(args.site.clone(), args.machine.clone());
@@ -342,14 +396,20 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("subscribing to {heartbeat_key}"))?;
+    let identity = EdgeIdentity {
+        site: keys.site.clone(),
+        machine: keys.machine.clone(),
+        epoch,
+    };
+    let mut audit = match &args.audit {
+        Some(path) => EdgeAudit::open(path, &identity)?,
+        None => EdgeAudit::off(),
+    };
     let mut authority = Authority::new(
-        EdgeIdentity {
-            site: keys.site.clone(),
-            machine: keys.machine.clone(),
-            epoch,
-        },
+        identity,
         AuthorityConfig {
             watchdog: Duration::from_millis(args.watchdog_ms),
+            operator_keys,
             ..AuthorityConfig::default()
         },
         loggrip_net::new_epoch().0,
@@ -386,11 +446,12 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 let Ok(query) = query else { break };
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                 let response = authority.handle_command_bytes(&bytes, Instant::now());
+                audit.command(&bytes, &response.reply);
                 let reply = link.seal_reply(response.reply)?;
                 if let Err(e) = query.reply(command_key.clone(), reply).await {
                     tracing::warn!("command reply not sent: {e}");
                 }
-                carry_out(&mut link, &mut producer, response.effects).await?;
+                carry_out(&mut link, &mut producer, &mut audit, response.effects).await?;
             }
             sample = heartbeats.recv_async() => {
                 let Ok(sample) = sample else { break };
@@ -398,11 +459,11 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 if let Err(e) = &response.verdict {
                     tracing::debug!("heartbeat refused: {e}");
                 }
-                carry_out(&mut link, &mut producer, response.effects).await?;
+                carry_out(&mut link, &mut producer, &mut audit, response.effects).await?;
             }
             _ = watchdog_tick.tick() => {
                 let effects = authority.tick(Instant::now());
-                carry_out(&mut link, &mut producer, effects).await?;
+                carry_out(&mut link, &mut producer, &mut audit, effects).await?;
             }
             _ = status_tick.tick() => {
                 // The first status goes out at start-up, before a rate can be measured.
@@ -420,6 +481,9 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 }
                 if let Some(reason) = last_skip.take() {
                     issues.push(format!("{skipped} frames skipped so far; last: {reason}"));
+                }
+                if let Some(e) = audit.failure() {
+                    issues.push(format!("audit log not written: {e}"));
                 }
                 let status = EdgeStatus {
                     mode: authority.mode(),
@@ -460,17 +524,17 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                         }
                         samples.publish.push(t0.elapsed().as_secs_f32() * 1e3);
                         frames += 1;
-                        carry_out(&mut link, &mut producer, effects).await?;
+                        carry_out(&mut link, &mut producer, &mut audit, effects).await?;
                     }
                     Feed::GripStarted { order } => {
                         match authority.grip_started(order.candidate, now) {
-                            Ok(effects) => carry_out(&mut link, &mut producer, effects).await?,
+                            Ok(effects) => carry_out(&mut link, &mut producer, &mut audit, effects).await?,
                             Err(e) => tracing::warn!("crane report: {e}"),
                         }
                     }
                     Feed::GripFinished { order, result } => {
                         match authority.grip_finished(order.candidate, result, now) {
-                            Ok(effects) => carry_out(&mut link, &mut producer, effects).await?,
+                            Ok(effects) => carry_out(&mut link, &mut producer, &mut audit, effects).await?,
                             Err(e) => tracing::warn!("crane report: {e}"),
                         }
                     }
@@ -488,6 +552,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
             }
         }
     }
+    audit.close();
     tracing::info!(frames, skipped, bytes_sent = link.bytes_sent, "edge done");
     for (channel, t) in link.traffic() {
         tracing::info!(

@@ -5,6 +5,8 @@
 //! edge granted, and checks that a reply answers the command it claims to. A retry re-sends the
 //! *same bytes* (same sequence number), so the edge answers it the same way and never executes a
 //! command twice. [`send`] is the thin Zenoh part: one query, a timeout, bounded retries.
+//! With a signing key ([`Commander::signing_with`]) every command and heartbeat leaves signed
+//! (ed25519, `loggrip_common::auth`): an edge with an allow-list refuses anything else.
 //!
 //! [`CommandSink`] is the command path as the station and the web page use it: "send this
 //! action to that machine, give me the edge's reply". [`ZenohSink`] is the real one (a shared
@@ -17,6 +19,7 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
+use loggrip_common::auth::{self, SigningIdentity};
 use loggrip_common::protocol::keys::{Channel, MachineKeys};
 use loggrip_common::protocol::operator_to_edge::{
     Action, Command, CommandReply, ControlToken, OperatorHeartbeat, Outcome, RejectReason,
@@ -66,6 +69,15 @@ pub struct Commander {
     operator: OperatorId,
     epoch: SessionEpoch,
     links: BTreeMap<(String, String), Link>,
+    signing: Option<SigningIdentity>,
+}
+
+/// A signing key that belongs to another operator than the one commanding.
+#[derive(Debug, thiserror::Error)]
+#[error("the signing key is {key_operator}'s, but this station commands as {operator}")]
+pub struct KeyMismatch {
+    pub key_operator: OperatorId,
+    pub operator: OperatorId,
 }
 
 impl Commander {
@@ -74,6 +86,32 @@ impl Commander {
             operator,
             epoch,
             links: BTreeMap::new(),
+            signing: None,
+        }
+    }
+
+    /// Signs every command and heartbeat from now on with `identity`, which must be this
+    /// operator's.
+    pub fn signing_with(mut self, identity: SigningIdentity) -> Result<Self, KeyMismatch> {
+        if identity.operator != self.operator {
+            return Err(KeyMismatch {
+                key_operator: identity.operator,
+                operator: self.operator,
+            });
+        }
+        self.signing = Some(identity);
+        Ok(self)
+    }
+
+    /// Whether commands leave signed.
+    pub fn signs(&self) -> bool {
+        self.signing.is_some()
+    }
+
+    fn seal(&self, bytes: Vec<u8>) -> Vec<u8> {
+        match &self.signing {
+            Some(identity) => auth::sign(&bytes, &identity.key),
+            None => bytes,
         }
     }
 
@@ -119,11 +157,12 @@ impl Commander {
             },
             sent_at_ns,
         );
+        let bytes = protocol::encode(&envelope)?;
         Ok(Prepared {
             machine: machine.clone(),
             action,
             seq: envelope.header.seq,
-            bytes: protocol::encode(&envelope)?,
+            bytes: self.seal(bytes),
         })
     }
 
@@ -139,7 +178,8 @@ impl Commander {
             operator,
             control_token: link.token,
         };
-        link.sender.encode(body, sent_at_ns)
+        let bytes = link.sender.encode(body, sent_at_ns)?;
+        Ok(self.seal(bytes))
     }
 
     /// Whether `reply` answers `prepared` (same operator epoch and sequence number).
@@ -165,6 +205,22 @@ impl Commander {
             _ => {}
         }
     }
+}
+
+/// A refusal of a payload the edge could not attribute (it did not decode, or its signature
+/// did not verify): it names no operator and no sequence number, but it came back on this
+/// query (Zenoh routes a query's replies to the querier only), so it is this command's answer.
+fn anonymous(reply: &CommandReply) -> bool {
+    reply.operator.is_none()
+        && reply.command_seq == 0
+        && matches!(
+            reply.outcome,
+            Outcome::Rejected {
+                reason: RejectReason::Malformed { .. }
+                    | RejectReason::WrongVersion { .. }
+                    | RejectReason::NotAuthorized { .. }
+            }
+        )
 }
 
 fn answers(operator_epoch: SessionEpoch, prepared: &Prepared, reply: &CommandReply) -> bool {
@@ -205,7 +261,7 @@ pub async fn send(
                     error,
                 }
             })?;
-            if answers(operator_epoch, prepared, &decoded.body) {
+            if answers(operator_epoch, prepared, &decoded.body) || anonymous(&decoded.body) {
                 return Ok(decoded.body);
             }
         }
@@ -247,6 +303,7 @@ pub struct ZenohSink {
     commander: Arc<Mutex<Commander>>,
     timeout: Duration,
     attempts: u32,
+    audit: crate::audit::StationAudit,
 }
 
 impl ZenohSink {
@@ -262,7 +319,15 @@ impl ZenohSink {
             commander,
             timeout,
             attempts,
+            audit: crate::audit::StationAudit::off(),
         }
+    }
+
+    /// Records every command sent and every reply in `audit`.
+    #[must_use]
+    pub fn with_audit(mut self, audit: crate::audit::StationAudit) -> Self {
+        self.audit = audit;
+        self
     }
 
     /// The same path with other timing (e.g. one short try for the release at exit).
@@ -293,7 +358,10 @@ impl CommandSink for ZenohSink {
         Box::pin(async move {
             let prepared = prepared?;
             let epoch = this.lock().epoch();
-            let reply = send(&this.session, epoch, &prepared, this.timeout, this.attempts).await?;
+            this.audit.sent(&prepared);
+            let result = send(&this.session, epoch, &prepared, this.timeout, this.attempts).await;
+            this.audit.answered(&prepared, &result);
+            let reply = result?;
             this.lock().on_reply(&prepared, &reply);
             Ok(Sent {
                 seq: prepared.seq,
@@ -377,5 +445,29 @@ mod tests {
         let mut other_epoch = accepted(&c, &a, None);
         other_epoch.command_epoch = SessionEpoch(8);
         assert!(!c.answers(&a, &other_epoch));
+    }
+
+    #[test]
+    fn a_signing_commander_signs_commands_and_heartbeats_as_itself() {
+        let anna: OperatorId = "anna@cabin".parse().unwrap();
+        let key = SigningIdentity::from_seed(anna.clone(), [4; 32]);
+        let keys = auth::OperatorKeys::new([(anna.clone(), key.public_key())]).unwrap();
+        let mut c = Commander::new(anna, SessionEpoch(7))
+            .signing_with(key)
+            .unwrap();
+        assert!(c.signs());
+        let p = c.prepare(&machine(), Action::EStop, 0).unwrap();
+        let opened = keys.authenticate(&p.bytes).expect("signed by a listed key");
+        let sent: Envelope<Command> = protocol::decode(opened.payload).unwrap();
+        assert_eq!(sent.body.action, Action::EStop);
+        let hb = c.heartbeat(&machine(), 0).unwrap();
+        let opened = keys.authenticate(&hb).expect("heartbeat signed");
+        assert!(protocol::decode::<OperatorHeartbeat>(opened.payload).is_ok());
+        // A key of someone else is refused up front.
+        let bert = SigningIdentity::from_seed("bert".parse().unwrap(), [5; 32]);
+        let err = Commander::new("anna@cabin".parse().unwrap(), SessionEpoch(7))
+            .signing_with(bert)
+            .unwrap_err();
+        assert_eq!(err.key_operator.as_str(), "bert");
     }
 }

@@ -6,8 +6,10 @@
 //! [`record`] writes what they hear as Rerun recordings (`loggrip_record`).
 //! The operator never imports the edge: all it knows of it is `loggrip_common::protocol`.
 
+pub mod audit;
 pub mod commander;
 pub mod fleet;
+pub mod keys;
 pub mod record;
 pub mod router;
 pub mod send;

@@ -24,6 +24,11 @@ enum Command {
     Send(loggrip_operator::send::SendArgs),
     /// Run a Zenoh router for edges and operators that connect as clients.
     Router(loggrip_operator::router::RouterArgs),
+    /// Make an operator's ed25519 signing key (secret, mode 0600) and print the line for the
+    /// edges' allow-lists (`loggrip-edge run --operator-keys FILE`).
+    Keygen(loggrip_operator::keys::KeygenArgs),
+    /// Audit logs: `audit verify FILE` checks an edge's or a station's hash-chained log.
+    Audit(loggrip_operator::audit::AuditArgs),
 }
 
 fn main() -> ExitCode {
@@ -63,6 +68,23 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
         }
         Command::Router(args) => runtime.block_on(loggrip_operator::router::route(args))?,
+        Command::Keygen(args) => {
+            let line = loggrip_operator::keys::keygen(&args)?;
+            eprintln!(
+                "wrote {} (secret, mode 0600); add this line to each edge's allow-list:",
+                args.out.display()
+            );
+            println!("{line}");
+        }
+        Command::Audit(args) => match &args.command {
+            loggrip_operator::audit::AuditCommand::Verify(verify) => {
+                let (report, ok) = loggrip_operator::audit::verify(verify)?;
+                println!("{report}");
+                if !ok {
+                    return Ok(ExitCode::FAILURE);
+                }
+            }
+        },
     }
     Ok(ExitCode::SUCCESS)
 }

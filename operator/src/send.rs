@@ -12,7 +12,7 @@ use loggrip_common::protocol::keys::MachineKeys;
 use loggrip_common::protocol::operator_to_edge::{Action, CommandReply, Outcome};
 use loggrip_common::protocol::{MachineId, OperatorId, SiteId, unix_now_ns};
 
-use crate::commander::{self, Commander};
+use crate::commander;
 
 /// The commands `send` knows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -63,15 +63,24 @@ pub struct SendArgs {
     #[arg(long)]
     pub json: bool,
 
+    /// Sign the command with this operator key file (`loggrip-operator keygen`; mode 0600).
+    /// An edge with an allow-list refuses unsigned commands, even `estop`.
+    #[arg(long, value_name = "FILE", env = "LOGGRIP_SIGNING_KEY")]
+    pub signing_key: Option<std::path::PathBuf>,
+
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
 
 /// Sends the command; `Ok(reply)` whatever the edge decided, `Err` when no reply came.
 pub async fn send(args: &SendArgs) -> anyhow::Result<CommandReply> {
+    let mut commander = crate::keys::commander(
+        &args.operator,
+        args.signing_key.as_deref(),
+        loggrip_net::new_epoch(),
+    )?;
     let session = loggrip_net::open_session(&args.zenoh).await?;
     let machine = MachineKeys::new(args.site.clone(), args.machine.clone());
-    let mut commander = Commander::new(args.operator.clone(), loggrip_net::new_epoch());
     let prepared = commander.prepare(&machine, args.action.action(), unix_now_ns())?;
     let result = commander::send(
         &session,

@@ -90,6 +90,19 @@ pub struct StationArgs {
     #[arg(long)]
     pub json: bool,
 
+    /// Sign every command and heartbeat with this operator key file (`loggrip-operator
+    /// keygen`; mode 0600, its operator must be `--operator`). Edges with an allow-list refuse
+    /// anything unsigned (docs/security.md).
+    #[arg(long, value_name = "FILE", env = "LOGGRIP_SIGNING_KEY")]
+    pub signing_key: Option<std::path::PathBuf>,
+
+    /// Keep an audit log here: every command sent, every reply (or its absence), every mode,
+    /// control and grip event the machines report; hash-chained, synced before a command
+    /// leaves (`loggrip-operator audit verify FILE`). An existing log is verified and
+    /// continued; a tampered one is refused.
+    #[arg(long, value_name = "FILE", env = "LOGGRIP_STATION_AUDIT")]
+    pub audit: Option<std::path::PathBuf>,
+
     /// Heartbeat period (ms); the edge holds when it hears none for its watchdog period.
     #[arg(long, default_value_t = 100, value_name = "MS")]
     pub heartbeat_ms: u64,
@@ -246,20 +259,32 @@ impl Heartbeats {
 /// Runs the station until its end condition.
 #[allow(clippy::too_many_lines)] // One select loop over every input reads best in one place.
 pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
+    let commander = Arc::new(Mutex::new(crate::keys::commander(
+        &args.operator,
+        args.signing_key.as_deref(),
+        loggrip_net::new_epoch(),
+    )?));
+    let audit = match &args.audit {
+        Some(path) => {
+            let epoch = commander
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .epoch();
+            crate::audit::StationAudit::open(path, &args.operator, epoch)?
+        }
+        None => crate::audit::StationAudit::off(),
+    };
     let http = bind_http(args.http).await?;
     let session = loggrip_net::open_session(&args.zenoh).await?;
     let recorder = crate::record::spawn(&session, &args.record).await?;
     let machine = MachineKeys::new(args.site.clone(), args.machine.clone());
-    let commander = Arc::new(Mutex::new(Commander::new(
-        args.operator.clone(),
-        loggrip_net::new_epoch(),
-    )));
     let sink = ZenohSink::new(
         session.clone(),
         commander.clone(),
         Duration::from_millis(500),
         4,
-    );
+    )
+    .with_audit(audit.clone());
     let web = WebState::new(Arc::new(sink.clone()), args.operator.to_string());
     let server = http.map(|l| serve_http(l, web.clone())).transpose()?;
     let data_key = format!("{}/**", keys::ROOT);
@@ -386,6 +411,9 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                         samples_refused += 1;
                     }
                     Ok(applied) => {
+                        if let (Applied::Event(event), Some((from, _))) = (&applied, keys::parse(&key)) {
+                            audit.edge_event(&from, event);
+                        }
                         if keys::parse(&key).is_none_or(|(m, _)| m != machine) {
                             continue;
                         }
@@ -469,6 +497,7 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
             tracing::warn!("release of control: {e}");
         }
     }
+    audit.close();
     if let Some(recorder) = recorder {
         for file in recorder.finish().await {
             tracing::info!("recording written: {}", file.display());

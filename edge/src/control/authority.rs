@@ -3,6 +3,7 @@
 use std::collections::BTreeSet;
 use std::time::Instant;
 
+use loggrip_common::auth::{self, AuthError};
 use loggrip_common::protocol::edge_to_operator::{EdgeEvent, GripCandidates, Mode};
 use loggrip_common::protocol::operator_to_edge::{
     Action, Command, CommandReply, ControlToken, OperatingMode, OperatorHeartbeat, Outcome,
@@ -64,6 +65,8 @@ pub struct HeartbeatResponse {
 /// Why a heartbeat did not count (log it at debug level: observers' stations may send some).
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum HeartbeatRefused {
+    #[error("heartbeat not authorized: {0}")]
+    NotAuthorized(AuthError),
     #[error("heartbeat does not decode: {0}")]
     Decode(#[from] ProtocolError),
     #[error("heartbeat addressed to {site}/{machine}")]
@@ -145,6 +148,35 @@ impl Choices {
 }
 
 type Verdict = Result<Option<ControlToken>, RejectReason>;
+
+/// Why a payload never reached the command checks.
+enum Refusal {
+    Auth(AuthError),
+    Decode(ProtocolError),
+}
+
+/// A signed payload of another version, or one too short to hold a key and a signature, is
+/// refused like any payload that does not decode; a key or signature that fails is
+/// `NotAuthorized`.
+fn reject_auth(e: &AuthError) -> RejectReason {
+    match e {
+        AuthError::Header(e) => reject_decode(e),
+        AuthError::WrongVersion { found, expected } => RejectReason::WrongVersion {
+            found: *found,
+            expected: *expected,
+        },
+        AuthError::Truncated { .. } => RejectReason::Malformed {
+            detail: truncate(&e.to_string(), MAX_DETAIL_LEN),
+        },
+        AuthError::Unsigned
+        | AuthError::BadKey
+        | AuthError::BadSignature { .. }
+        | AuthError::UnknownKey { .. }
+        | AuthError::SignerMismatch { .. } => RejectReason::NotAuthorized {
+            detail: truncate(&e.to_string(), MAX_DETAIL_LEN),
+        },
+    }
+}
 
 impl Authority {
     /// A fresh authority in `Manual`, nobody in control. `nonce_seed` seeds the RNG of control
@@ -237,13 +269,31 @@ impl Authority {
     // ----- entry points -------------------------------------------------------------------
 
     /// Handles one command payload as it came off the network, at `now`.
+    /// The first check is the signature (against the allow-list, if the edge has one: see
+    /// [`AuthorityConfig::operator_keys`]); a payload that fails it is answered
+    /// `NotAuthorized` and not even decoded further.
     pub fn handle_command_bytes(&mut self, bytes: &[u8], now: Instant) -> CommandResponse {
         let mut effects = self.run_timers(now);
-        let reply = match decode::<Command>(bytes) {
+        let reply = match self.authenticate::<Command>(bytes, |c| &c.operator) {
             Ok(envelope) => self.command(&envelope, now, &mut effects),
-            Err(e) => anonymous_reply(reject_decode(&e)),
+            Err(Refusal::Auth(e)) => anonymous_reply(reject_auth(&e)),
+            Err(Refusal::Decode(e)) => anonymous_reply(reject_decode(&e)),
         };
         CommandResponse { reply, effects }
+    }
+
+    /// Signature first, then the decode, then: the decoded message must name the signer.
+    fn authenticate<M: loggrip_common::protocol::WireMessage>(
+        &self,
+        bytes: &[u8],
+        operator: impl Fn(&M) -> &OperatorId,
+    ) -> Result<Envelope<M>, Refusal> {
+        let authenticated =
+            auth::authenticate(self.config.operator_keys.as_ref(), bytes).map_err(Refusal::Auth)?;
+        let envelope = decode::<M>(authenticated.payload).map_err(Refusal::Decode)?;
+        auth::check_signer(authenticated.signer.as_ref(), operator(&envelope.body))
+            .map_err(Refusal::Auth)?;
+        Ok(envelope)
     }
 
     /// Handles one decoded command (the simulator and tests; the network path is
@@ -259,11 +309,16 @@ impl Authority {
     }
 
     /// Handles one heartbeat payload as it came off the network, at `now`.
+    /// Heartbeats are authenticated like commands: a forged heartbeat would keep the
+    /// watchdog from stopping a grip nobody supervises.
     pub fn handle_heartbeat_bytes(&mut self, bytes: &[u8], now: Instant) -> HeartbeatResponse {
-        match decode::<OperatorHeartbeat>(bytes) {
+        match self.authenticate::<OperatorHeartbeat>(bytes, |h| &h.operator) {
             Ok(envelope) => self.handle_heartbeat(&envelope, now),
-            Err(e) => HeartbeatResponse {
-                verdict: Err(HeartbeatRefused::Decode(e)),
+            Err(refusal) => HeartbeatResponse {
+                verdict: Err(match refusal {
+                    Refusal::Auth(e) => HeartbeatRefused::NotAuthorized(e),
+                    Refusal::Decode(e) => HeartbeatRefused::Decode(e),
+                }),
                 effects: self.run_timers(now),
             },
         }

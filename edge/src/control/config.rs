@@ -2,6 +2,7 @@
 
 use std::time::Duration;
 
+use loggrip_common::auth::OperatorKeys;
 use loggrip_common::protocol::{MachineId, SessionEpoch, SiteId};
 
 /// The edge session the authority speaks for: commands must be addressed to this site and
@@ -42,6 +43,11 @@ pub struct AuthorityConfig {
     /// Most operator sessions (operator id, operator epoch) whose replay windows are kept; the
     /// least recently used is dropped first, never the one that holds control.
     pub max_operator_sessions: usize,
+    /// The operators who may command this machine, by ed25519 public key: every command and
+    /// heartbeat must be signed by one of them, and name that operator, before any other
+    /// check. `None` (a development setup: the simulator, tests on loopback) accepts unsigned
+    /// payloads and still verifies signed ones; the edge warns at start-up. docs/security.md.
+    pub operator_keys: Option<OperatorKeys>,
 }
 
 impl Default for AuthorityConfig {
@@ -56,6 +62,7 @@ impl Default for AuthorityConfig {
             max_candidates: 4096,
             retry_window: Duration::from_secs(5),
             max_operator_sessions: 256,
+            operator_keys: None,
         }
     }
 }

@@ -10,6 +10,9 @@
 //! - **Modes** (`Mode` on the wire): `Manual` (propose only), `SemiAuto` (the crane moves only
 //!   on an approval), `Hold` (paused; `Resume` returns to the mode before), `EStop` (latched
 //!   until `ResetEStop` by the controlling operator, then `Manual`).
+//! - **Signatures**: with an allow-list (`AuthorityConfig::operator_keys`), every command and
+//!   heartbeat must be signed by a listed operator's ed25519 key and name that operator
+//!   (`loggrip_common::auth`); this is checked before anything else.
 //! - **Control**: one operator *session* (operator id + operator epoch) holds control, granted
 //!   on `RequestControl` with a [`ControlToken`](loggrip_common::protocol::operator_to_edge::ControlToken)
 //!   bound to the edge's epoch. Every action but `RequestControl` and `EStop` needs it.
@@ -32,6 +35,8 @@ pub mod replay;
 
 #[cfg(test)]
 mod props;
+#[cfg(test)]
+mod signed_tests;
 #[cfg(test)]
 mod tests;
 

@@ -519,12 +519,15 @@ impl Harness {
         }
 
         let Some(env) = decoded else {
-            // (e) undecodable bytes: refused, nothing happens.
+            // (e) undecodable bytes: refused, nothing happens. (Random bytes with the signed
+            // kind byte carry a key and signature that do not verify: `NotAuthorized`.)
             prop_assert!(orders.is_empty());
             let refused = matches!(
                 r.reply.outcome,
                 Outcome::Rejected {
-                    reason: RejectReason::Malformed { .. } | RejectReason::WrongVersion { .. }
+                    reason: RejectReason::Malformed { .. }
+                        | RejectReason::WrongVersion { .. }
+                        | RejectReason::NotAuthorized { .. }
                 }
             );
             prop_assert!(refused, "undecodable bytes answered {:?}", r.reply.outcome);
