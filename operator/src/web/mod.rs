@@ -59,6 +59,7 @@ pub fn app(state: WebState) -> Router {
         .route("/api/machines/{site}/{machine}/camera.jpg", get(camera))
         .route("/api/machines/{site}/{machine}/commands", post(command))
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
         .with_state(state)
 }
 
@@ -221,6 +222,15 @@ async fn not_found() -> AppError {
         StatusCode::NOT_FOUND,
         "not_found",
         "no such page or API route",
+    )
+}
+
+/// A known route with the wrong method (e.g. `GET .../commands`): JSON like every other error.
+async fn method_not_allowed(method: axum::http::Method) -> AppError {
+    AppError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!("{method} is not allowed here: the commands route takes POST, the others GET"),
     )
 }
 
