@@ -5,6 +5,7 @@
 //! (`tower::ServiceExt::oneshot`), no network.
 #![allow(clippy::unwrap_used)]
 
+use std::fmt::Write as _;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
@@ -147,7 +148,7 @@ fn command_body() -> impl Strategy<Value = String> {
         (action, proptest::collection::vec((field, value), 0..3)).prop_map(|(action, fields)| {
             let mut body = format!("{{\"action\":\"{action}\"");
             for (k, v) in fields {
-                body.push_str(&format!(",\"{k}\":{v}"));
+                let _ = write!(body, ",\"{k}\":{v}");
             }
             body.push('}');
             body
@@ -191,10 +192,12 @@ proptest! {
         ],
     ) {
         let (web, sink) = station();
-        let enc = |s: &str| -> String {
-            s.bytes().map(|b| format!("%{b:02X}")).collect()
-        };
-        let uri = format!("/api/machines/{}/{}{}", enc(&site), enc(&machine), enc_path(&suffix));
+        let uri = format!(
+            "/api/machines/{}/{}{}",
+            percent(&site),
+            percent(&machine),
+            enc_path(&suffix)
+        );
         for req in [
             Request::get(&uri).body(Body::empty()).unwrap(),
             Request::post(&uri)
@@ -214,7 +217,7 @@ proptest! {
     #[test]
     fn any_query_string_is_answered_cleanly(query in "[ -~]{0,40}") {
         let (web, _) = station();
-        let q: String = query.bytes().map(|b| format!("%{b:02X}")).collect();
+        let q = percent(&query);
         for path in ["/api/fleet", "/api/machines/it/m1", "/metrics", "/healthz"] {
             let req = Request::get(format!("{path}?{q}")).body(Body::empty()).unwrap();
             let (status, reply) = call(&web, req);
@@ -223,15 +226,24 @@ proptest! {
     }
 }
 
+/// Every byte of `s` percent-encoded.
+fn percent(s: &str) -> String {
+    let mut out = String::with_capacity(3 * s.len());
+    for b in s.bytes() {
+        let _ = write!(out, "%{b:02X}");
+    }
+    out
+}
+
 /// A path suffix: slashes, letters, digits and `._-` kept, everything else percent-encoded.
 fn enc_path(s: &str) -> String {
-    s.bytes()
-        .map(|b| {
-            if b == b'/' || b.is_ascii_alphanumeric() || b"._-".contains(&b) {
-                char::from(b).to_string()
-            } else {
-                format!("%{b:02X}")
-            }
-        })
-        .collect()
+    let mut out = String::with_capacity(3 * s.len());
+    for b in s.bytes() {
+        if b == b'/' || b.is_ascii_alphanumeric() || b"._-".contains(&b) {
+            out.push(char::from(b));
+        } else {
+            let _ = write!(out, "%{b:02X}");
+        }
+    }
+    out
 }
