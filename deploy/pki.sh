@@ -424,6 +424,13 @@ router_config() {
 $(common_tail)
   transport: {
     link: {
+      // Every machine's candidates leave the router on each operator's one link: room for
+      // tens of machines at 15 Hz (zenoh's default: 2 batches, a droppable message dropped
+      // after 1 ms; docs/load.md).
+      tx: { queue: {
+        size: { interactive_high: 16 },
+        congestion_control: { drop: { wait_before_drop: 10000 } },
+      } },
       protocols: ["tls"],
       tls: {
         // Client certificates must chain to the site CA (and only to it).

@@ -462,6 +462,16 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 carry_out(&mut link, &mut producer, &mut audit, response.effects).await?;
             }
             _ = watchdog_tick.tick() => {
+                // Heartbeats that arrived while this loop was busy (a long frame, a slow
+                // publish) count before the watchdog judges: `select!` may pick this branch
+                // ahead of them, which held the crane for an operator that was there.
+                while let Ok(Some(sample)) = heartbeats.try_recv() {
+                    let response = authority.handle_heartbeat_bytes(&sample.payload().to_bytes(), Instant::now());
+                    if let Err(e) = &response.verdict {
+                        tracing::debug!("heartbeat refused: {e}");
+                    }
+                    carry_out(&mut link, &mut producer, &mut audit, response.effects).await?;
+                }
                 let effects = authority.tick(Instant::now());
                 carry_out(&mut link, &mut producer, &mut audit, effects).await?;
             }

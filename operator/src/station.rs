@@ -22,7 +22,7 @@ use anyhow::Context as _;
 use loggrip_common::cli::ZenohArgs;
 use loggrip_common::protocol::edge_to_operator::{EdgeEvent, GraspClass, Mode};
 use loggrip_common::protocol::keys::{self, Channel, MachineKeys};
-use loggrip_common::protocol::operator_to_edge::{Action, OperatingMode, Outcome};
+use loggrip_common::protocol::operator_to_edge::{Action, OperatingMode, Outcome, RejectReason};
 use loggrip_common::protocol::{CandidateId, MachineId, OperatorId, SiteId, unix_now_ns};
 
 use crate::commander::{CommandError, CommandSink as _, Commander, Sent, ZenohSink};
@@ -107,6 +107,16 @@ pub struct StationArgs {
     #[arg(long, default_value_t = 100, value_name = "MS")]
     pub heartbeat_ms: u64,
 
+    /// How long to wait for the edge's reply to one attempt of a command (ms). It must exceed
+    /// the link's round trip: on a satellite or a congested cellular link, raise it.
+    #[arg(long, default_value_t = 500, value_name = "MS")]
+    pub command_timeout_ms: u64,
+
+    /// Attempts per command before it is reported unanswered (every attempt sends the same
+    /// signed bytes; the edge answers a repeat from its reply cache and never acts twice).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=20), value_name = "N")]
+    pub command_attempts: u32,
+
     /// Where the web page and HTTP API listen (docs/operator.md), or `off`
     /// [default: 127.0.0.1:8080; when that port is taken, a free port of 127.0.0.1, logged].
     /// An address given here that cannot be bound is an error.
@@ -134,6 +144,9 @@ pub struct Summary {
     pub candidate_latency_ms: Latency,
     pub samples_refused: u64,
 }
+
+/// How long an approved grip may go without its end heard before the station asks again.
+const IN_FLIGHT_RECHECK: Duration = Duration::from_secs(15);
 
 /// How long the station keeps listening after its machine went offline.
 const OFFLINE_GRACE: Duration = Duration::from_millis(500);
@@ -281,8 +294,8 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
     let sink = ZenohSink::new(
         session.clone(),
         commander.clone(),
-        Duration::from_millis(500),
-        4,
+        Duration::from_millis(args.command_timeout_ms.max(1)),
+        args.command_attempts,
     )
     .with_audit(audit.clone());
     let web = WebState::new(Arc::new(sink.clone()), args.operator.to_string());
@@ -326,7 +339,16 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
     let mut samples_refused = 0;
     let mut latencies_ms = Vec::new();
     let mut stage = Stage::Waiting;
-    let mut in_flight: Option<CandidateId> = None;
+    // The grip this station approved and waits the end of, and since when. Its end is the
+    // edge's GripDone or GripFailed event; one lost with a link (a router restart) would stall
+    // the station for good, so after IN_FLIGHT_RECHECK it approves again (the edge answers
+    // `Busy` while the grip goes on: then it waits again).
+    let mut in_flight: Option<(CandidateId, Instant)> = None;
+    // Auto-approve resumes a machine that holds without this station having sent it `Hold`:
+    // its watchdog, or control lapsing, held it during a link outage (the event that said so
+    // may have been lost with the link; the status says Hold). Never after a Hold this station
+    // or its page sent, never from an emergency stop (that is not Hold).
+    let mut resume_in_flight = false;
     let mut seen_online = false;
     let mut heartbeat = tokio::time::interval(Duration::from_millis(args.heartbeat_ms.max(10)));
     let deadline = args
@@ -368,6 +390,9 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
             }
             reply = replies.recv() => {
                 let Some((action, result)) = reply else { break };
+                if action == Action::Resume {
+                    resume_in_flight = false;
+                }
                 match result {
                     Err(e) => {
                         tracing::warn!("{e}");
@@ -387,10 +412,25 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                                 tracing::info!("in control of {}/{}, semi-auto", machine.site, machine.machine);
                                 stage = Stage::Driving;
                             }
+                            (Action::SetMode { .. }, Outcome::Rejected { reason: RejectReason::WrongMode { mode: Mode::Hold } })
+                                if args.policy == Policy::AutoApprove && !web.hold_sent(&machine) =>
+                            {
+                                // Control came back while the machine still holds: resume it
+                                // (it returns to the mode it held from).
+                                tracing::info!("the machine is still held: resuming");
+                                resume_in_flight = true;
+                                send(Action::Resume);
+                            }
+                            (Action::Resume, Outcome::Accepted { .. }) => {
+                                tracing::info!("resumed {}/{}", machine.site, machine.machine);
+                                // A hold stops the crane: no grip is under way any more.
+                                in_flight = None;
+                                stage = Stage::Driving;
+                            }
                             (action, Outcome::Rejected { reason }) => {
                                 tracing::warn!("{} rejected: {reason}", action.name());
-                                if matches!(action, Action::Approve { .. }) {
-                                    in_flight = None;
+                                if let Action::Approve { candidate, .. } = action {
+                                    in_flight = (*reason == RejectReason::Busy).then(|| (*candidate, Instant::now()));
                                 }
                                 if !web.holds_control(&machine) {
                                     stage = Stage::Waiting;
@@ -424,14 +464,27 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                             }
                             Applied::Event(EdgeEvent::GripDone { candidate, logs_lifted }) => {
                                 tracing::info!("grip {candidate} done: {logs_lifted} logs");
-                                if in_flight == Some(candidate) { in_flight = None; }
+                                in_flight = None; // One grip at a time: whichever ended, none is under way.
                             }
                             Applied::Event(EdgeEvent::GripFailed { candidate, reason }) => {
                                 tracing::warn!("grip {candidate} failed: {reason}");
-                                if in_flight == Some(candidate) { in_flight = None; }
+                                in_flight = None; // One grip at a time: whichever ended, none is under way.
                             }
                             Applied::Event(EdgeEvent::ModeChanged { to, .. }) if to != Mode::SemiAuto && stage == Stage::Driving => {
                                 tracing::warn!("the machine left semi-auto ({to:?})");
+                            }
+                            Applied::Status
+                                if args.policy == Policy::AutoApprove
+                                    && stage == Stage::Driving
+                                    && !resume_in_flight
+                                    && web.holds_control(&machine)
+                                    && !web.hold_sent(&machine)
+                                    && web.lock().fleet.machine(&machine).and_then(|m| m.status.as_ref()).is_some_and(|(s, _)| s.mode == Mode::Hold) =>
+                            {
+                                // The machine is heard again, and holds by its own doing.
+                                tracing::info!("the machine holds (its watchdog, or control lapsed); resuming");
+                                resume_in_flight = true;
+                                send(Action::Resume);
                             }
                             Applied::Candidates => {
                                 // (age ms, edge session, the proposal if graspable)
@@ -450,10 +503,10 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                                 latencies_ms.push(age_ms);
                                 if args.policy == Policy::AutoApprove
                                     && stage == Stage::Driving
-                                    && in_flight.is_none()
+                                    && in_flight.is_none_or(|(_, since)| since.elapsed() >= IN_FLIGHT_RECHECK)
                                     && let Some(candidate) = graspable
                                 {
-                                    in_flight = Some(candidate);
+                                    in_flight = Some((candidate, Instant::now()));
                                     send(Action::Approve { candidate, edge_epoch });
                                 }
                             }

@@ -4,6 +4,8 @@
 //! Every process these tests start talks to 127.0.0.1 only, with multicast scouting off (the
 //! binaries force it off; see `loggrip_common::cli`).
 
+pub mod impair;
+
 use std::path::PathBuf;
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;

@@ -74,6 +74,9 @@ pub struct Shared {
     pub metrics: BTreeMap<(String, String), MachineMetrics>,
     /// Most recent last; at most [`COMMANDS_KEPT`].
     pub commands: VecDeque<CommandRecord>,
+    /// Machines this station (its loop or a page) sent `Hold` to, with no `Resume` or
+    /// `ResetEStop` sent since: a hold an operator asked for, which nothing here undoes on its own.
+    pub holds_sent: std::collections::BTreeSet<String>,
 }
 
 impl Shared {
@@ -130,6 +133,7 @@ impl WebState {
                     fleet: Fleet::new(),
                     metrics: BTreeMap::new(),
                     commands: VecDeque::new(),
+                    holds_sent: std::collections::BTreeSet::new(),
                 }),
                 version,
                 sink,
@@ -212,6 +216,11 @@ impl WebState {
         result
     }
 
+    /// Whether this station sent `machine` a `Hold` it has not resumed from since.
+    pub fn hold_sent(&self, machine: &MachineKeys) -> bool {
+        self.lock().holds_sent.contains(&machine_id(machine))
+    }
+
     /// Applies one liveliness change.
     pub fn liveliness(&self, key: &str, online: bool) -> Result<Applied, Refused> {
         let result = self.lock().fleet.apply_liveliness(key, online);
@@ -233,6 +242,16 @@ impl WebState {
                 .commands_sent
                 .entry(action.name())
                 .or_default() += 1;
+            // Before it leaves: a Hold without a reply may still have been carried out.
+            match action {
+                Action::Hold => {
+                    shared.holds_sent.insert(machine_id(machine));
+                }
+                Action::Resume | Action::ResetEStop => {
+                    shared.holds_sent.remove(&machine_id(machine));
+                }
+                _ => {}
+            }
         }
         let result = self.inner.sink.send(machine, action).await;
         let record = {
