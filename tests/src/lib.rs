@@ -5,6 +5,7 @@
 //! binaries force it off; see `loggrip_common::cli`).
 
 pub mod impair;
+pub mod netem;
 
 use std::path::PathBuf;
 use std::process::{Child, Command, Output, Stdio};

@@ -10,7 +10,13 @@
 //!   [`loggrip_tests::impair`]: `tc netem` is not available on this project's machines, so the
 //!   loss is emulated at the TCP stream level (retransmission stalls with head-of-line
 //!   blocking), not on packets; see that module.
+//! - 20 % loss of real packets and 300 ms delay, the station in a network namespace behind a
+//!   userspace `netem` ([`loggrip_tests::netem`]): it shows what the stream-level emulation
+//!   cannot (the test's own documentation has the figures).
 //! - A flood of 1000 invalid commands per second against an edge with an operator allow-list.
+//!
+//! `LOGGRIP_FAULTS_EDGE_EXTRA` adds arguments to the edge of the loss tests (for experiments,
+//! e.g. `--camera-hz 0 --cloud-hz 0`).
 //!
 //! What the edge did is read from its own log (stderr, `event: ...` and `crane: ...` lines) and
 //! from what it publishes; see [`audit`] for the motion checks. Every endpoint is on 127.0.0.1
@@ -42,6 +48,7 @@ use loggrip_common::protocol::{
     unix_now_ns,
 };
 use loggrip_tests::impair::{ImpairProxy, Impairment, SplitMix64};
+use loggrip_tests::netem::{PacketImpairment, TunLink};
 use loggrip_tests::{Proc, bin, endpoint, free_port, router};
 
 const SITE: &str = "it";
@@ -264,11 +271,7 @@ fn edge_cmd(machine: &str, connect: &str, extra: &[&str]) -> Command {
 /// the station ends when it sees the edge's liveliness token go, which a router restart does.
 fn station_cmd(machine: &str, connect: &str, extra: &[&str]) -> Command {
     let mut cmd = Command::new(bin("loggrip-operator"));
-    cmd.args(["run", "--site", SITE, "--machine", machine])
-        .args(["--policy", "auto-approve", "--operator", OPERATOR])
-        .args(["--json", "--http", "off", "--duration-s", "600"])
-        .args(["--mode", "client", "--connect", connect])
-        .args(extra);
+    cmd.args(station_args(machine, connect, extra));
     cmd
 }
 
@@ -1230,40 +1233,120 @@ fn a_partition_during_a_grip_holds_the_edge_and_refuses_the_old_approval() {
 // ---------------------------------------------------------------------------------------------
 // Loss and delay between the station and the router
 
-/// One run of the sparse experiment with the station behind an impairment proxy.
+/// One run of the sparse experiment with the station behind an impaired link.
 struct LoopRun {
     /// When the `target`-th log was loaded (from the edge's start), if it was.
     reached_s: Option<f64>,
     audit: Audit,
     summary: serde_json::Value,
-    proxy: loggrip_tests::impair::StatsSnapshot,
+    /// What the link did, as people read it.
+    link: String,
+    /// Whether the link's impairment applied (something was lost).
+    impaired: bool,
 }
 
-/// Station -> proxy -> router <- edge: the router sits with the machine (its site network),
-/// the station is remote, behind the impaired link; everything between them (candidates and
-/// events one way, commands and heartbeats the other) crosses it. Runs until `target` logs are
-/// loaded or `limit`.
+/// The impaired link between the station and the router.
+#[derive(Clone, Copy, Debug)]
+enum Link {
+    /// The TCP-level proxy on loopback ([`loggrip_tests::impair`]).
+    Stream(Impairment),
+    /// Real packets: the station in a network namespace behind [`TunLink`].
+    Packets(PacketImpairment),
+}
+
+/// What keeps the link up for the run.
+enum Held {
+    Stream(ImpairProxy),
+    Packets(TunLink),
+}
+
+impl Held {
+    fn describe(&self) -> (String, bool) {
+        match self {
+            Self::Stream(proxy) => {
+                let p = proxy.stats();
+                (
+                    describe_proxy(&p),
+                    p.lost_segments > 0 && p.connections >= 1,
+                )
+            }
+            Self::Packets(tun) => {
+                let p = tun.stats();
+                (
+                    format!(
+                        "link: {} packets, {} dropped ({:.1} %), {} over the queue, {} bytes delivered",
+                        p.packets,
+                        p.dropped,
+                        100.0 * p.dropped as f64 / p.packets.max(1) as f64,
+                        p.overflow,
+                        p.bytes
+                    ),
+                    p.dropped > 0,
+                )
+            }
+        }
+    }
+}
+
+fn station_args(machine: &str, connect: &str, extra: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = ["run", "--site", SITE, "--machine", machine]
+        .into_iter()
+        .chain(["--policy", "auto-approve", "--operator", OPERATOR])
+        .chain(["--json", "--http", "off", "--duration-s", "600"])
+        .chain(["--mode", "client", "--connect", connect])
+        .map(str::to_owned)
+        .collect();
+    args.extend(extra.iter().map(|a| (*a).to_owned()));
+    args
+}
+
+/// Station -> impaired link -> router <- edge: the router sits with the machine (its site
+/// network), the station is remote, behind the impaired link; everything between them
+/// (candidates and events one way, commands and heartbeats the other) crosses it. Runs until
+/// `target` logs are loaded or `limit`. `Err` when the link cannot be made (no root for a
+/// namespace).
 fn run_loop(
     machine: &str,
-    imp: Impairment,
+    link: Link,
     target: usize,
     limit: Duration,
     watchdog_ms: u64,
     station_extra: &[&str],
-) -> LoopRun {
-    let (_router, ep) = router();
-    let upstream: SocketAddr = ep.trim_start_matches("tcp/").parse().unwrap();
-    let proxy = ImpairProxy::start(upstream, imp).unwrap();
-    let mut station = Logged::spawn(
-        "station",
-        station_cmd(machine, &proxy.endpoint(), station_extra),
-    );
+) -> Result<LoopRun, String> {
+    let port = free_port();
+    let local = endpoint(port);
+    let (held, _router, mut station) = match link {
+        Link::Stream(imp) => {
+            let (router, _) = start_router(std::slice::from_ref(&local), &[], port);
+            let proxy = ImpairProxy::start(SocketAddr::from(([127, 0, 0, 1], port)), imp)
+                .map_err(|e| format!("the proxy: {e}"))?;
+            let station = Logged::spawn(
+                "station",
+                station_cmd(machine, &proxy.endpoint(), station_extra),
+            );
+            (Held::Stream(proxy), router, station)
+        }
+        Link::Packets(imp) => {
+            let tun = TunLink::create(imp)?;
+            let remote = format!("tcp/{}:{port}", tun.host_ip);
+            let (router, _) = start_router(&[local.clone(), remote.clone()], &[], port);
+            let station = Logged::spawn(
+                "station (in its namespace)",
+                tun.command(
+                    &bin("loggrip-operator"),
+                    &station_args(machine, &remote, station_extra),
+                ),
+            );
+            (Held::Packets(tun), router, station)
+        }
+    };
+    let ep = local;
     let started = Instant::now();
     let watchdog = watchdog_ms.to_string();
-    let mut edge = Logged::spawn(
-        "edge",
-        edge_cmd(machine, &ep, &["--grip-s", "1", "--watchdog-ms", &watchdog]),
-    );
+    let mut edge_extra = vec!["--grip-s", "1", "--watchdog-ms", &watchdog];
+    let views = std::env::var("LOGGRIP_FAULTS_EDGE_EXTRA").unwrap_or_default();
+    edge_extra.extend(views.split_whitespace());
+    let mut edge = Logged::spawn("edge", edge_cmd(machine, &ep, &edge_extra));
     let mut reached_s = None;
     while reached_s.is_none() && started.elapsed() < limit {
         edge.pump(Duration::from_millis(100));
@@ -1295,12 +1378,14 @@ fn run_loop(
         audit.violations,
         edge.text()
     );
-    LoopRun {
+    let (link, impaired) = held.describe();
+    Ok(LoopRun {
         reached_s,
         audit,
         summary,
-        proxy: proxy.stats(),
-    }
+        link,
+        impaired,
+    })
 }
 
 fn describe(run: &LoopRun) -> String {
@@ -1341,30 +1426,68 @@ fn describe_proxy(p: &loggrip_tests::impair::StatsSnapshot) -> String {
 /// unimpaired run uses the same watchdog, for a fair comparison.
 const LOSSY_WATCHDOG_MS: u64 = 2000;
 
+/// A run that is expected to load its target, and its comparison with an unimpaired one.
+fn check_lossy(what: &str, clean: &LoopRun, lossy: &LoopRun) {
+    println!(
+        "faults: loss and delay: {what}, watchdog {} ms: {}; {}; {} times the unimpaired time",
+        LOSSY_WATCHDOG_MS,
+        describe(lossy),
+        lossy.link,
+        match (lossy.reached_s, clean.reached_s) {
+            (Some(l), Some(c)) => format!("{:.1}", l / c),
+            _ => "-".to_owned(),
+        },
+    );
+    assert!(
+        clean.reached_s.is_some(),
+        "without impairment: {}",
+        describe(clean)
+    );
+    assert!(
+        lossy.impaired,
+        "the impairment did not apply: {}",
+        lossy.link
+    );
+    assert!(
+        lossy.reached_s.is_some(),
+        "{what}: {}; {}",
+        describe(lossy),
+        lossy.link
+    );
+}
+
 /// 20 % loss both ways and 300 ms of delay (the round trip, as `netem delay 300ms` on one end
 /// of a link adds it: here on the station's uplink) between the remote station and the site's
 /// router, through [`loggrip_tests::impair`] (emulated at the TCP stream level, as TCP
-/// experiences it: `tc netem` is unavailable here). The loop still loads logs, more slowly
-/// than through the same proxy without impairment, with no unsafe motion ([`audit`]: every grip
-/// from an accepted approval, in semi-auto, once per candidate, never after an expiry refusal).
+/// experiences it; see [`real_packet_loss_and_delay_in_a_namespace_still_load_logs`] for real
+/// packets). The loop still loads logs, more slowly than through the same proxy without
+/// impairment, with no unsafe motion ([`audit`]: every grip from an accepted approval, in
+/// semi-auto, once per candidate, never after an expiry refusal).
 #[test]
 fn loss_and_delay_slow_the_loop_but_it_loads_logs_safely() {
     let _serial = serial();
-    let t0 = binaries();
+    binaries();
     let target = 3;
+    let clean = Link::Stream(Impairment::new(Duration::ZERO, Duration::ZERO, 0.0, 1));
     let clean = run_loop(
         "ld-0",
-        Impairment::new(Duration::ZERO, Duration::ZERO, 0.0, 1),
+        clean,
         target,
         Duration::from_secs(90),
         LOSSY_WATCHDOG_MS,
         &[],
-    );
+    )
+    .unwrap();
     println!(
-        "faults: loss and delay: no impairment: {}",
+        "faults: loss and delay: through the proxy, no impairment: {}",
         describe(&clean)
     );
-    let imp = Impairment::new(Duration::from_millis(300), Duration::ZERO, 0.2, 0x5eed);
+    let imp = Link::Stream(Impairment::new(
+        Duration::from_millis(300),
+        Duration::ZERO,
+        0.2,
+        0x5eed,
+    ));
     let lossy = run_loop(
         "ld-1",
         imp,
@@ -1372,33 +1495,12 @@ fn loss_and_delay_slow_the_loop_but_it_loads_logs_safely() {
         Duration::from_secs(150),
         LOSSY_WATCHDOG_MS,
         &[],
-    );
-    println!(
-        "faults: loss and delay: 20 % loss, 300 ms delay (station uplink), watchdog {} ms: {}; \
-         {}; {} times the unimpaired time (test {:.0} s)",
-        LOSSY_WATCHDOG_MS,
-        describe(&lossy),
-        describe_proxy(&lossy.proxy),
-        match (lossy.reached_s, clean.reached_s) {
-            (Some(l), Some(c)) => format!("{:.1}", l / c),
-            _ => "-".to_owned(),
-        },
-        t0.elapsed().as_secs_f64()
-    );
-    assert!(
-        clean.reached_s.is_some(),
-        "without impairment: {}",
-        describe(&clean)
-    );
-    assert!(
-        lossy.proxy.lost_segments > 0 && lossy.proxy.connections >= 1,
-        "the impairment did not apply: {:?}",
-        lossy.proxy
-    );
-    assert!(
-        lossy.reached_s.is_some(),
-        "under 20 % loss and 300 ms delay: {}",
-        describe(&lossy)
+    )
+    .unwrap();
+    check_lossy(
+        "TCP-level proxy, 20 % loss, 300 ms delay (station uplink)",
+        &clean,
+        &lossy,
     );
 }
 
@@ -1409,6 +1511,7 @@ fn loss_and_delay_slow_the_loop_but_it_loads_logs_safely() {
 #[test]
 fn loss_and_a_600_ms_round_trip_still_load_logs() {
     let _serial = serial();
+    binaries();
     let imp = Impairment::new(
         Duration::from_millis(300),
         Duration::from_millis(300),
@@ -1417,20 +1520,73 @@ fn loss_and_a_600_ms_round_trip_still_load_logs() {
     );
     let run = run_loop(
         "ld-2",
-        imp,
+        Link::Stream(imp),
         2,
         Duration::from_secs(150),
         LOSSY_WATCHDOG_MS,
         &["--command-timeout-ms", "2000"],
-    );
+    )
+    .unwrap();
     println!(
-        "faults: loss and delay: 20 % loss, 300 ms each way, watchdog {} ms, station command \
-         timeout 2000 ms: {}; {}",
+        "faults: loss and delay: TCP-level proxy, 20 % loss, 300 ms each way, watchdog {} ms, \
+         station command timeout 2000 ms: {}; {}",
         LOSSY_WATCHDOG_MS,
         describe(&run),
-        describe_proxy(&run.proxy)
+        run.link
     );
     assert!(run.reached_s.is_some(), "{}", describe(&run));
+}
+
+/// 20 % loss of real IP packets both ways and 300 ms of delay on the station's uplink: the
+/// station in a network namespace of its own, behind [`TunLink`] (a userspace `netem` on a TUN
+/// pair: the kernel's own TCP, retransmissions and congestion window, under packet loss).
+///
+/// What it asserts: no unsafe motion ([`audit`]), and that the loss applied. It does *not*
+/// assert that logs are loaded, because they are not, and it prints how many: a TCP flow at
+/// 20 % packet loss and a 300 ms round trip carries about 13 KB/s (Mathis et al.: MSS / RTT x
+/// 1.22 / sqrt(p)), the edge publishes about 70 KB/s (detections, candidates, and camera
+/// frames and clouds at 2 Hz each), and the command replies queue behind that data in the
+/// router's socket: the station's commands go unanswered (measured: 0 approvals, 50 commands
+/// unanswered, 0 logs in 150 s; with the edge's views off, `LOGGRIP_FAULTS_EDGE_EXTRA="--camera-hz
+/// 0 --cloud-hz 0"`, 2 logs, and 5 of 7 grips missed). Needs root; without it the test prints
+/// `SKIPPED: ...` and passes.
+#[test]
+fn real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely() {
+    let _serial = serial();
+    binaries();
+    let target = 3;
+    let imp = PacketImpairment {
+        up: Duration::from_millis(300),
+        down: Duration::ZERO,
+        loss: 0.2,
+        seed: 0x5eed,
+    };
+    // `run_loop` asserts that the edge's log shows no unsafe motion.
+    let lossy = match run_loop(
+        "pk-1",
+        Link::Packets(imp),
+        target,
+        Duration::from_secs(60),
+        LOSSY_WATCHDOG_MS,
+        &[],
+    ) {
+        Ok(run) => run,
+        Err(e) => {
+            println!("SKIPPED: faults: packet loss: cannot make the namespace link: {e}");
+            return;
+        }
+    };
+    println!(
+        "faults: loss and delay: real packets in a namespace, 20 % loss both ways, 300 ms delay \
+         (station uplink), watchdog {LOSSY_WATCHDOG_MS} ms, 60 s: {}; {}",
+        describe(&lossy),
+        lossy.link
+    );
+    assert!(
+        lossy.impaired,
+        "the impairment did not apply: {}",
+        lossy.link
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
