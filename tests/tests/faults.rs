@@ -15,8 +15,10 @@
 //!   cannot (the test's own documentation has the figures).
 //! - A flood of 1000 invalid commands per second against an edge with an operator allow-list.
 //!
-//! `LOGGRIP_FAULTS_EDGE_EXTRA` adds arguments to the edge of the loss tests (for experiments,
-//! e.g. `--camera-hz 0 --cloud-hz 0`).
+//! For experiments: `LOGGRIP_FAULTS_EDGE_EXTRA` adds arguments to the edge of the loss tests
+//! (e.g. `--camera-hz 0 --cloud-hz 0`), `LOGGRIP_FAULTS_STATION_EXTRA` to every station (e.g.
+//! `--command-timeout-ms 2000`), and `LOGGRIP_FAULTS_ROUTER_CONFIG` gives every router a
+//! `--config` file.
 //!
 //! What the edge did is read from its own log (stderr, `event: ...` and `crane: ...` lines) and
 //! from what it publishes; see [`audit`] for the motion checks. Every endpoint is on 127.0.0.1
@@ -280,6 +282,9 @@ fn station_cmd(machine: &str, connect: &str, extra: &[&str]) -> Command {
 fn start_router(listen: &[String], connect: &[String], port: u16) -> (Proc, Instant) {
     let mut cmd = Command::new(bin("loggrip-operator"));
     cmd.arg("router");
+    if let Some(config) = std::env::var_os("LOGGRIP_FAULTS_ROUTER_CONFIG") {
+        cmd.arg("--config").arg(config);
+    }
     for l in listen {
         cmd.args(["--listen", l]);
     }
@@ -1297,6 +1302,9 @@ fn station_args(machine: &str, connect: &str, extra: &[&str]) -> Vec<String> {
         .map(str::to_owned)
         .collect();
     args.extend(extra.iter().map(|a| (*a).to_owned()));
+    if let Ok(more) = std::env::var("LOGGRIP_FAULTS_STATION_EXTRA") {
+        args.extend(more.split_whitespace().map(str::to_owned));
+    }
     args
 }
 
