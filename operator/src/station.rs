@@ -64,6 +64,23 @@ pub enum Policy {
     AutoApprove,
 }
 
+/// Whether the station receives camera frames and point clouds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Views {
+    On,
+    Off,
+}
+
+/// The next sample of any of `subscribers` (at least one); `None` once one has closed.
+async fn next_sample(
+    subscribers: &[zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >],
+) -> Option<zenoh::sample::Sample> {
+    let waits = subscribers.iter().map(|s| Box::pin(s.recv_async()));
+    futures_util::future::select_all(waits).await.0.ok()
+}
+
 /// Arguments of `loggrip-operator run`.
 #[derive(Debug, clap::Args)]
 pub struct StationArgs {
@@ -122,6 +139,13 @@ pub struct StationArgs {
     /// An address given here that cannot be bound is an error.
     #[arg(long, value_name = "ADDR|off")]
     pub http: Option<HttpAddr>,
+
+    /// `off`: do not receive the machines' camera frames and point clouds (most of an edge's
+    /// data: about 50 of its 70 KB/s by default). For a station on a slow or lossy link,
+    /// where that data would queue ahead of the command replies; the page then shows no
+    /// camera. `--recordings` still receives everything.
+    #[arg(long, value_enum, default_value = "on")]
+    pub views: Views,
 
     #[command(flatten)]
     pub record: crate::record::RecordArgs,
@@ -300,12 +324,28 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
     .with_audit(audit.clone());
     let web = WebState::new(Arc::new(sink.clone()), args.operator.to_string());
     let server = http.map(|l| serve_http(l, web.clone())).transpose()?;
-    let data_key = format!("{}/**", keys::ROOT);
-    let data = session
-        .declare_subscriber(data_key.clone())
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("subscribing to {data_key}"))?;
+    let data_keys = match args.views {
+        Views::On => vec![format!("{}/**", keys::ROOT)],
+        Views::Off => [
+            Channel::Status,
+            Channel::Detections,
+            Channel::Candidates,
+            Channel::Events,
+        ]
+        .into_iter()
+        .map(|c| keys::fleet(None, c))
+        .collect(),
+    };
+    let mut data = Vec::with_capacity(data_keys.len());
+    for key in data_keys {
+        data.push(
+            session
+                .declare_subscriber(key.clone())
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("subscribing to {key}"))?,
+        );
+    }
     let alive = session
         .liveliness()
         .declare_subscriber(keys::fleet(None, Channel::Alive))
@@ -441,8 +481,8 @@ pub async fn run(args: StationArgs) -> anyhow::Result<Summary> {
                     }
                 }
             }
-            sample = data.recv_async() => {
-                let Ok(sample) = sample else { break };
+            sample = next_sample(&data) => {
+                let Some(sample) = sample else { break };
                 let key = sample.key_expr().as_str().to_owned();
                 let now = Instant::now();
                 match web.ingest(&key, &sample.payload().to_bytes(), now) {

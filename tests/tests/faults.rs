@@ -1550,14 +1550,15 @@ fn loss_and_a_600_ms_round_trip_still_load_logs() {
 /// pair: the kernel's own TCP, retransmissions and congestion window, under packet loss).
 ///
 /// What it asserts: no unsafe motion ([`audit`]), and that the loss applied. It does *not*
-/// assert that logs are loaded, because they are not, and it prints how many: a TCP flow at
-/// 20 % packet loss and a 300 ms round trip carries about 13 KB/s (Mathis et al.: MSS / RTT x
-/// 1.22 / sqrt(p)), the edge publishes about 70 KB/s (detections, candidates, and camera
-/// frames and clouds at 2 Hz each), and the command replies queue behind that data in the
-/// router's socket: the station's commands go unanswered (measured: 0 approvals, 50 commands
-/// unanswered, 0 logs in 150 s; with the edge's views off, `LOGGRIP_FAULTS_EDGE_EXTRA="--camera-hz
-/// 0 --cloud-hz 0"`, 2 logs, and 5 of 7 grips missed). Needs root; without it the test prints
-/// `SKIPPED: ...` and passes.
+/// assert that the target is reached, because it is not, and it prints how many logs were
+/// loaded. A TCP flow at 20 % packet loss and a 300 ms round trip carries a few tens of KB/s
+/// (Mathis et al.: about MSS / RTT x 1.22 / sqrt(p)); the edge publishes about 70 KB/s
+/// (detections, candidates, and camera frames and clouds at 2 Hz each), and with a station as
+/// shipped the command replies queue behind that data in the router's socket: 0 approvals, 50
+/// commands unanswered, 0 logs in 150 s. The station here runs `--views off
+/// --command-timeout-ms 2000`: every command answered, 1-2 logs in 60 s, most approvals
+/// `Superseded` (the candidates arrive seconds late) and some grips missing their log
+/// (docs/reliability.md). Needs root; without it the test prints `SKIPPED: ...` and passes.
 #[test]
 fn real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely() {
     let _serial = serial();
@@ -1569,14 +1570,16 @@ fn real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely() {
         loss: 0.2,
         seed: 0x5eed,
     };
-    // `run_loop` asserts that the edge's log shows no unsafe motion.
+    // `run_loop` asserts that the edge's log shows no unsafe motion. The station as
+    // docs/operator.md advises for such a link: no views, a command timeout above the round
+    // trip (with neither: 0 approvals, every command unanswered).
     let lossy = match run_loop(
         "pk-1",
         Link::Packets(imp),
         target,
         Duration::from_secs(60),
         LOSSY_WATCHDOG_MS,
-        &[],
+        &["--views", "off", "--command-timeout-ms", "2000"],
     ) {
         Ok(run) => run,
         Err(e) => {
