@@ -1577,7 +1577,7 @@ fn real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely() {
         "pk-1",
         Link::Packets(imp),
         target,
-        Duration::from_secs(60),
+        Duration::from_mins(1),
         LOSSY_WATCHDOG_MS,
         &["--views", "off", "--command-timeout-ms", "2000"],
     ) {
