@@ -1472,7 +1472,7 @@ fn check_lossy(what: &str, clean: &LoopRun, lossy: &LoopRun) {
 /// 20 % loss both ways and 300 ms of delay (the round trip, as `netem delay 300ms` on one end
 /// of a link adds it: here on the station's uplink) between the remote station and the site's
 /// router, through [`loggrip_tests::impair`] (emulated at the TCP stream level, as TCP
-/// experiences it; see [`real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely`]
+/// experiences it; see [`real_packet_loss_and_delay_in_a_namespace_still_load_logs_safely`]
 /// for real packets). The loop still loads logs (at least one of its 3 in 150 s; see
 /// [`check_lossy`]), more slowly than through the same proxy without impairment, with no unsafe
 /// motion ([`audit`]: every grip from an accepted approval, in
@@ -1557,18 +1557,18 @@ fn loss_and_a_600_ms_round_trip_still_load_logs() {
 /// station in a network namespace of its own, behind [`TunLink`] (a userspace `netem` on a TUN
 /// pair: the kernel's own TCP, retransmissions and congestion window, under packet loss).
 ///
-/// What it asserts: no unsafe motion ([`audit`]), and that the loss applied. It does *not*
-/// assert that the target is reached, because it is not, and it prints how many logs were
-/// loaded. A TCP flow at 20 % packet loss and a 300 ms round trip carries a few tens of KB/s
+/// What it asserts: no unsafe motion ([`audit`]), that the loss applied, and that the loop still
+/// loads logs (at least one in 90 s; the target of 3 is reached in some runs, not all; see
+/// [`check_lossy`] for the missed grips). A TCP flow at 20 % packet loss and a 300 ms round trip carries a few tens of KB/s
 /// (Mathis et al.: about MSS / RTT x 1.22 / sqrt(p)); the edge publishes about 70 KB/s
 /// (detections, candidates, and camera frames and clouds at 2 Hz each), and with a station as
 /// shipped the command replies queue behind that data in the router's socket: 0 approvals, 50
 /// commands unanswered, 0 logs in 150 s. The station here runs `--views off
-/// --command-timeout-ms 2000`: every command answered, 1-2 logs in 60 s, most approvals
+/// --command-timeout-ms 2000`: every command answered, 2-3 logs in 60 s, many approvals
 /// `Superseded` (the candidates arrive seconds late) and some grips missing their log
 /// (docs/reliability.md). Needs root; without it the test prints `SKIPPED: ...` and passes.
 #[test]
-fn real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely() {
+fn real_packet_loss_and_delay_in_a_namespace_still_load_logs_safely() {
     let _serial = serial();
     binaries();
     let target = 3;
@@ -1585,7 +1585,7 @@ fn real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely() {
         "pk-1",
         Link::Packets(imp),
         target,
-        Duration::from_mins(1),
+        Duration::from_secs(90),
         LOSSY_WATCHDOG_MS,
         &["--views", "off", "--command-timeout-ms", "2000"],
     ) {
@@ -1597,13 +1597,19 @@ fn real_packet_loss_and_delay_in_a_namespace_moves_nothing_unsafely() {
     };
     println!(
         "faults: loss and delay: real packets in a namespace, 20 % loss both ways, 300 ms delay \
-         (station uplink), watchdog {LOSSY_WATCHDOG_MS} ms, 60 s: {}; {}",
+         (station uplink), watchdog {LOSSY_WATCHDOG_MS} ms, at most 90 s: {}; {}",
         describe(&lossy),
         lossy.link
     );
     assert!(
         lossy.impaired,
         "the impairment did not apply: {}",
+        lossy.link
+    );
+    assert!(
+        lossy.audit.logs_loaded >= 1,
+        "no log loaded in 90 s through real packet loss: {}; {}",
+        describe(&lossy),
         lossy.link
     );
 }
