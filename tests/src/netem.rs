@@ -124,7 +124,8 @@ fn open_tun(name: &str) -> Result<File, String> {
     Ok(file)
 }
 
-fn ip(args: &[&str]) -> Result<(), String> {
+/// Runs `ip ARGS`; the error names the command and what `ip` said.
+pub fn ip(args: &[&str]) -> Result<(), String> {
     let out = Command::new("ip")
         .args(args)
         .output()
@@ -138,6 +139,25 @@ fn ip(args: &[&str]) -> Result<(), String> {
             String::from_utf8_lossy(&out.stderr).trim()
         ))
     }
+}
+
+/// A tag for names of interfaces and namespaces (this process and the time, 16 bits), and a
+/// third octet `S` in 1..=250 such that no address of this machine starts with `PREFIX.S.`.
+pub fn free_subnet(prefix: &str) -> Result<(u32, u32), String> {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.subsec_nanos());
+    let tag = (std::process::id() ^ nanos) & 0xffff;
+    let used = Command::new("ip")
+        .args(["-o", "addr"])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .unwrap_or_default();
+    let subnet = (0..250)
+        .map(|i| 1 + (tag + i) % 250)
+        .find(|n| !used.contains(&format!("{prefix}.{n}.")))
+        .ok_or_else(|| format!("no free {prefix}.S.0 subnet"))?;
+    Ok((tag, subnet))
 }
 
 /// Waits until `file` is readable, at most `timeout`.
@@ -212,19 +232,7 @@ fn writer(to: &File, queue: &Receiver<(Instant, Vec<u8>)>, stop: &AtomicBool, co
 impl TunLink {
     /// Creates the namespace and the impaired link to it, and starts forwarding.
     pub fn create(impairment: PacketImpairment) -> Result<Self, String> {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.subsec_nanos());
-        let tag = (std::process::id() ^ nanos) & 0xffff;
-        let used = Command::new("ip")
-            .args(["-o", "addr"])
-            .output()
-            .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
-            .unwrap_or_default();
-        let subnet = (0..250)
-            .map(|i| 1 + (tag + i) % 250)
-            .find(|n| !used.contains(&format!("10.78.{n}.")))
-            .ok_or("no free 10.78.S.0/24 subnet")?;
+        let (tag, subnet) = free_subnet("10.78")?;
         let namespace = format!("lgnetem-{tag:04x}");
         let host_if = format!("lgt{tag:04x}h");
         let inner_if = format!("lgt{tag:04x}n");

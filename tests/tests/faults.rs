@@ -50,7 +50,7 @@ use loggrip_common::protocol::{
     unix_now_ns,
 };
 use loggrip_tests::impair::{ImpairProxy, Impairment, SplitMix64};
-use loggrip_tests::netem::{PacketImpairment, TunLink};
+use loggrip_tests::netem::{PacketImpairment, TunLink, free_subnet, ip};
 use loggrip_tests::{Proc, bin, endpoint, free_port, router};
 
 const SITE: &str = "it";
@@ -754,37 +754,9 @@ struct Netns {
     host_ip: String,
 }
 
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip")
-        .args(args)
-        .output()
-        .map_err(|e| format!("cannot run `ip`: {e}"))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!(
-            "`ip {}` failed: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))
-    }
-}
-
 impl Netns {
     fn create() -> Result<Self, String> {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.subsec_nanos());
-        let tag = (std::process::id() ^ nanos) & 0xffff;
-        let used = Command::new("ip")
-            .args(["-o", "addr"])
-            .output()
-            .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
-            .unwrap_or_default();
-        let subnet = (0..250)
-            .map(|i| 1 + (tag + i) % 250)
-            .find(|n| !used.contains(&format!("10.77.{n}.")))
-            .ok_or("no free 10.77.N.0/30 subnet")?;
+        let (tag, subnet) = free_subnet("10.77")?;
         let ns = Self {
             name: format!("lgfault-{tag:04x}"),
             host_if: format!("lgf{tag:04x}h"),
