@@ -148,7 +148,9 @@ fn close_grapple(source: &mut dyn FrameSource, order: &CraneOrder) -> (GripResul
         return (result, None);
     };
     let result = match report.outcome {
-        GripOutcome::Gripped { .. } => GripResult::Done { logs_lifted: 1 },
+        GripOutcome::Gripped { log_ids } => GripResult::Done {
+            logs_lifted: u32::try_from(log_ids.len()).unwrap_or(u32::MAX),
+        },
         GripOutcome::Missed {
             nearest_log_id,
             distance_m,

@@ -132,6 +132,9 @@ fn run(
                     logs_left,
                 } => {
                     cleared |= logs_left == Some(0);
+                    if matches!(result, GripResult::Done { .. }) {
+                        pipeline.forget(&order.track_ids);
+                    }
                     Feed::GripFinished { order, result }
                 }
             });

@@ -16,6 +16,7 @@ use nalgebra::Vector3;
 
 use crate::control::Choices;
 use crate::frame::{Frame, Instance, SegmentError, Segmenter};
+use crate::grip::bundle::BundleEstimate;
 use crate::grip::{
     GripEstimate, GripEstimator, SelectionConfig, SkipCounts, estimate_frame, select_proposal,
 };
@@ -105,11 +106,54 @@ impl Pipeline {
         self.choices = choices;
     }
 
+    /// The logs of `tracks` were lifted: the estimator forgets them (a remembered model of a
+    /// lifted log must not become a bundle partner).
+    pub fn forget(&mut self, tracks: &[crate::track::TrackId]) {
+        self.estimator.forget(tracks);
+    }
+
     /// Also builds the view products (camera JPEG, log point cloud) at their rates.
     #[must_use]
     pub fn with_views(mut self, views: Views) -> Self {
         self.views = Some(views);
         self
+    }
+
+    /// The bundle candidates of `grips`, appended to `candidates`; returns the id of the
+    /// proposed one: the estimator's bundle around the proposed log, unless the operator chose a
+    /// log or rejected a member.
+    fn push_bundles(
+        &mut self,
+        grips: &crate::grip::GripOutput,
+        candidates: &mut Vec<GripCandidate>,
+    ) -> Option<CandidateId> {
+        let proposed_bundle = grips.proposed_bundle.filter(|&b| {
+            let bundle = &grips.bundles[b];
+            self.choices.selected_track.is_none()
+                && grips
+                    .proposal()
+                    .and_then(|p| p.track_id)
+                    .is_some_and(|t| bundle.track_ids.contains(&t))
+                && !bundle
+                    .track_ids
+                    .iter()
+                    .any(|t| self.choices.rejected_tracks.contains(t))
+        });
+        let mut proposed = None;
+        for (index, bundle) in grips.bundles.iter().enumerate() {
+            self.last_candidate += 1;
+            let id = CandidateId(self.last_candidate);
+            if proposed_bundle == Some(index) {
+                proposed = Some(id);
+            }
+            candidates.push(bundle_candidate(
+                id,
+                bundle,
+                self.method,
+                self.config.candidate_ttl_ms,
+            ));
+        }
+        proposed
     }
 
     /// Runs one frame; `capture_time_ns` is stamped on both messages.
@@ -186,6 +230,9 @@ impl Pipeline {
                     }),
                 ttl_ms: self.config.candidate_ttl_ms,
             });
+        }
+        if let Some(id) = self.push_bundles(&grips, &mut candidates) {
+            proposed = Some(id);
         }
         Ok(FrameOutput {
             detections,
@@ -298,11 +345,52 @@ fn detections(
     }
 }
 
+/// The candidate of a bundle grip: every member's track, the grapple at the bundle's top above
+/// its combined centre of gravity, the largest member sigma per axis.
+fn bundle_candidate(
+    id: CandidateId,
+    bundle: &BundleEstimate,
+    method: GripMethod,
+    ttl_ms: u32,
+) -> GripCandidate {
+    let sigma = bundle.sigma_m;
+    // Every member's centre is in P_in at the nominal placement (else no bundle).
+    let all = GraspConditions {
+        a_left_arm: true,
+        b_right_arm: true,
+        c_opening: true,
+        d_height: true,
+        e_sweep: true,
+        f_roll: true,
+        g_yaw: true,
+    };
+    GripCandidate {
+        id,
+        track_ids: bundle.track_ids.clone(),
+        method,
+        grip_surface_world_m: bundle.grip_point_in_world.coords.into(),
+        grip_axis_world_m: Some(bundle.centre_of_gravity_in_world.coords.into()),
+        axis_world: bundle.axis_in_world.into_inner().into(),
+        range_m: bundle.range_m as f32,
+        grasp: GraspVerdict {
+            verdict: GraspClass::Graspable,
+            conditions: all,
+            probability: Some(bundle.grasp_probability as f32),
+        },
+        uncertainty: Some(GripUncertainty {
+            radial_m: sigma[0] as f32,
+            axial_m: sigma[1] as f32,
+            vertical_m: sigma[2] as f32,
+        }),
+        ttl_ms,
+    }
+}
+
 /// The edge's own verdict: would the grapple, placed at the estimate, close around the log *as
 /// the edge estimated it* (a cylinder along the estimated axis through the points' centroid,
 /// with the radius their middle extent suggests). The evaluation judges against the true log
 /// instead; this is what the operator sees before a grip.
-fn self_verdict(grapple: &Grapple, estimate: &GripEstimate) -> GraspVerdict {
+pub(crate) fn self_verdict(grapple: &Grapple, estimate: &GripEstimate) -> GraspVerdict {
     let axis: Vector3<f64> = estimate.axis_in_world.into_inner();
     let log = if let Some(model) = &estimate.log_model {
         // The method's own model of the whole log.

@@ -52,6 +52,11 @@ pub struct RunArgs {
     #[arg(long, default_value = "paper", value_name = "NAME")]
     pub method: String,
 
+    /// Bundle grips of the fused method: `on` proposes a grip around the proposed log and its
+    /// adjacent, parallel neighbours when the grapple holds them all; `off`, single logs only.
+    #[arg(long, default_value = "on", value_name = "ON_OFF", value_parser = ["on", "off"])]
+    pub bundles: String,
+
     /// Lowest detection score a candidate needs to be proposed. 0.4 is the low end of the
     /// threshold the paper found would have removed its road misdetections; 0 proposes from
     /// every detection, as the paper's method did.
@@ -259,7 +264,7 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         other => anyhow::bail!("unknown method `{other}`: expected `paper` or `fused`"),
     };
     let selection = methods::selection(args.min_score)?;
-    let estimator = methods::build_method(&args.method, selection)?;
+    let estimator = methods::build_method_with(&args.method, selection, args.bundles == "on")?;
     for (flag, hz) in [
         ("--camera-hz", args.camera_hz),
         ("--cloud-hz", args.cloud_hz),

@@ -26,7 +26,36 @@ fn args(source: &str, frames: u64) -> EvalArgs {
         json: true,
         estimates: None,
         quiet: true,
+        bundles: "on".to_owned(),
+        hook: None,
     }
+}
+
+#[test]
+fn the_hook_counts_the_logs_it_lifts_and_grips_with_one_method() {
+    // The dense pile's first 160 frames: the hook grips twice or more (one grip per 8 s).
+    let mut a = args("sim:dense", 160);
+    a.method = "fused".to_owned();
+    a.hook = Some(8.0);
+    let report = evaluate_args(&a).expect("eval runs");
+    let h = report.hook.expect("a hook report");
+    assert_eq!(h.logs_at_start, 10);
+    assert!(h.grips >= 2, "{h:?}");
+    assert_eq!(h.missed, 0, "{h:?}");
+    assert!(h.logs_lifted >= h.grips, "{h:?}");
+    assert_eq!(h.logs_left, h.logs_at_start - h.logs_lifted, "{h:?}");
+    let json = serde_json::to_value(&report).expect("json");
+    assert_eq!(json["hook"]["grips"], h.grips);
+    // Every grip changes the world: one method at a time, and a positive cycle.
+    let mut both = args("sim:dense", 5);
+    both.hook = Some(8.0);
+    let e = evaluate_args(&both).expect_err("two methods");
+    assert!(e.to_string().contains("one method"), "{e}");
+    let mut bad = args("sim:dense", 5);
+    bad.method = "paper".to_owned();
+    bad.hook = Some(0.0);
+    let e = evaluate_args(&bad).expect_err("zero cycle");
+    assert!(e.to_string().contains("positive"), "{e}");
 }
 
 fn assert_finite_numbers(value: &serde_json::Value, path: &str) {

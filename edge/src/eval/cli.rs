@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use super::methods::{SegmenterArgs, build_method, build_segmenter, parse_methods, selection};
+use super::methods::{SegmenterArgs, build_method_with, build_segmenter, parse_methods, selection};
 use super::pipeline::{EvalConfig, EvalHooks, evaluate};
 use super::report::EvalReport;
 use crate::sim::{SourceOptions, open_source};
@@ -56,6 +56,14 @@ pub struct EvalArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Bundle grips of the fused method (several adjacent logs at once): `on` or `off`.
+    #[arg(long, default_value = "on", value_name = "ON_OFF", value_parser = ["on", "off"])]
+    pub bundles: String,
+    /// Let the simulator's crane hook grip what the method proposes (as an operator approving
+    /// every proposal the edge judges graspable), one grip per SECONDS of capture time
+    /// (default 8), and count the logs lifted. One method at a time: each grip changes the world.
+    #[arg(long, value_name = "SECONDS", num_args = 0..=1, default_missing_value = "8")]
+    pub hook: Option<f64>,
 }
 
 /// Runs `eval`.
@@ -78,7 +86,7 @@ pub fn evaluate_args(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let selection = selection(args.min_score)?;
     let methods = parse_methods(&args.method)?
         .into_iter()
-        .map(|name| build_method(name, selection))
+        .map(|name| build_method_with(name, selection, args.bundles == "on"))
         .collect::<Result<Vec<_>, _>>()?;
     let mut segmenter = build_segmenter(&args.segmenter, args.seed.unwrap_or(0))?;
     let options = SourceOptions {
@@ -124,7 +132,10 @@ pub fn evaluate_args(args: &EvalArgs) -> anyhow::Result<EvalReport> {
         source.as_mut(),
         segmenter.as_mut(),
         methods,
-        &EvalConfig::default(),
+        &EvalConfig {
+            hook_cycle_s: args.hook,
+            ..EvalConfig::default()
+        },
         &mut hooks,
     )?;
     progress.finish_and_clear();

@@ -72,20 +72,34 @@ impl Default for SegmenterArgs {
     }
 }
 
-/// A fresh estimator for method `name`, proposing by `selection`.
+/// A fresh estimator for method `name`, proposing by `selection` (bundle grips on for the
+/// fused method).
 pub fn build_method(
     name: &str,
     selection: SelectionConfig,
+) -> Result<Box<dyn GripEstimator + Send>, EvalError> {
+    build_method_with(name, selection, true)
+}
+
+/// [`build_method`], choosing whether the fused method proposes bundle grips.
+pub fn build_method_with(
+    name: &str,
+    selection: SelectionConfig,
+    bundles: bool,
 ) -> Result<Box<dyn GripEstimator + Send>, EvalError> {
     match name {
         "paper" => Ok(Box::new(PaperEstimator::new(PaperConfig {
             selection,
             ..PaperConfig::default()
         }))),
-        "fused" => Ok(Box::new(FusedEstimator::new(FusedConfig {
-            selection,
-            ..FusedConfig::default()
-        }))),
+        "fused" => {
+            let defaults = FusedConfig::default();
+            Ok(Box::new(FusedEstimator::new(FusedConfig {
+                selection,
+                bundles: defaults.bundles.filter(|_| bundles),
+                ..defaults
+            })))
+        }
         _ => Err(EvalError::UnknownMethod {
             name: name.to_owned(),
             known: METHODS.join(", "),

@@ -18,16 +18,18 @@ use std::io::Write;
 use std::time::Instant;
 
 use indicatif::ProgressBar;
-use loggrip_common::graspable::Grapple;
+use loggrip_common::graspable::{Grapple, GraspClass};
 
 use super::report::{
-    AccuracyReport, EvalReport, MethodReport, StageMs, StageTimes, WithinSigma, percentile_stat,
+    AccuracyReport, BundleReport, EvalReport, HookReport, MethodReport, StageMs, StageTimes,
+    WithinSigma, percentile_stat,
 };
 use super::{ErrorAccumulator, TruthGrip, estimate_error, true_grips};
 use crate::frame::{Frame, Instance, LogTruth, Segmenter};
 use crate::grip::{GripEstimate, GripEstimator, SkipCounts, estimate_frame};
 use crate::sim::FrameSource;
-use crate::track::{SortTracker, TrackedInstance, TrackerConfig};
+use crate::sim::crane::{self, GripOutcome, GripTarget};
+use crate::track::{SortTracker, TrackId, TrackedInstance, TrackerConfig};
 
 /// Why an evaluation could not run (bad input *frames* are counted instead, see the module docs).
 #[derive(Debug, thiserror::Error)]
@@ -55,6 +57,14 @@ pub enum EvalError {
     WriteEstimates(#[source] std::io::Error),
     #[error(transparent)]
     Onnx(#[from] crate::segment::onnx::OnnxError),
+    #[error(
+        "--hook grips with one method at a time (the world changes with each grip); got {methods}"
+    )]
+    HookNeedsOneMethod { methods: usize },
+    #[error("--hook needs a source with a crane (the simulator); `{source_label}` has none")]
+    NoCrane { source_label: String },
+    #[error("--hook {cycle_s}: the grip cycle must be a positive number of seconds")]
+    BadHookCycle { cycle_s: f64 },
 }
 
 /// Settings of the evaluation that are not the source, segmenter or methods.
@@ -63,6 +73,9 @@ pub struct EvalConfig {
     /// The grapple for the graspable / on-the-border judgement.
     pub grapple: Grapple,
     pub tracker: TrackerConfig,
+    /// `Some(cycle_s)`: the crane hook grips the method's proposals ([`HookReport`]), one grip
+    /// per `cycle_s` seconds of capture time.
+    pub hook_cycle_s: Option<f64>,
 }
 
 /// One estimate as a line of the `--estimates` file (world frame, metres).
@@ -150,6 +163,12 @@ struct MethodState {
     skips: SkipCounts,
     frames_with_proposal: u64,
     unscored: u64,
+    /// Bundles: whether the method produced any, proposed ones, their logs, and how many held
+    /// every member (world frame, machine frame).
+    any_bundles: bool,
+    bundles_proposed: u64,
+    bundle_logs: u64,
+    bundles_held: [u64; 2],
 }
 
 impl MethodState {
@@ -165,11 +184,16 @@ impl MethodState {
             skips: SkipCounts::default(),
             frames_with_proposal: 0,
             unscored: 0,
+            any_bundles: false,
+            bundles_proposed: 0,
+            bundle_logs: 0,
+            bundles_held: [0; 2],
         }
     }
 
     /// The grip stage of one frame: estimate, write the lines, score the proposal and the
-    /// candidates.
+    /// candidates. Returns the grip an operator approving every proposal the edge judges
+    /// graspable would make (and whether it is a bundle).
     fn run_frame(
         &mut self,
         frame: &Frame,
@@ -178,7 +202,7 @@ impl MethodState {
         truths: &[TruthGrip],
         config: &EvalConfig,
         hooks: &mut EvalHooks<'_>,
-    ) -> Result<(), EvalError> {
+    ) -> Result<Option<(GripTarget, Vec<TrackId>)>, EvalError> {
         let started = Instant::now();
         let out = estimate_frame(self.estimator.as_mut(), frame, instances, tracks);
         self.grip_ms.push(ms_since(started));
@@ -239,7 +263,38 @@ impl MethodState {
                 }
             }
         }
-        Ok(())
+        self.any_bundles |= !out.bundles.is_empty();
+        let bundle = out.proposed_bundle.and_then(|b| out.bundles.get(b));
+        if let Some(b) = bundle
+            && let Some(target) =
+                GripTarget::from_estimate(b.grip_point_in_world, b.axis_in_world.into_inner())
+        {
+            self.bundles_proposed += 1;
+            self.bundle_logs += b.track_ids.len() as u64;
+            let held = |t: &GripTarget| {
+                truths
+                    .iter()
+                    .filter(|g| crane::frustum_held(t, &g.frustum))
+                    .count()
+            };
+            self.bundles_held[0] += u64::from(held(&target) >= b.track_ids.len());
+            if let Some(correction) = &true_from_slam
+                && let Some(machine) = GripTarget::from_estimate(
+                    correction * b.grip_point_in_world,
+                    correction * b.axis_in_world.into_inner(),
+                )
+            {
+                self.bundles_held[1] += u64::from(held(&machine) >= b.track_ids.len());
+            }
+            return Ok(Some((target, b.track_ids.clone())));
+        }
+        Ok(out.proposal().and_then(|e| {
+            let graspable =
+                crate::pipeline::self_verdict(&config.grapple, e).verdict == GraspClass::Graspable;
+            let target =
+                GripTarget::from_estimate(e.grip_point_in_world, e.axis_in_world.into_inner())?;
+            graspable.then(|| (target, e.track_id.into_iter().collect()))
+        }))
     }
 
     fn into_report(
@@ -275,6 +330,15 @@ impl MethodState {
                     vertical_pct: pct(self.within_sigma[2]),
                 }
             }),
+            bundles: self.any_bundles.then(|| {
+                let n = self.bundles_proposed.max(1) as f64;
+                BundleReport {
+                    proposed: self.bundles_proposed,
+                    mean_logs: self.bundle_logs as f64 / n,
+                    all_held_pct: 100.0 * self.bundles_held[0] as f64 / n,
+                    all_held_machine_pct: 100.0 * self.bundles_held[1] as f64 / n,
+                }
+            }),
         };
         (self.estimator.name().to_owned(), report)
     }
@@ -282,6 +346,8 @@ impl MethodState {
 
 /// Runs the evaluation over every frame of `source`. `source_label` names the source in the
 /// report. Truth: `source.logs_truth()`, read again each frame (a world may change).
+// One loop over the frames, every stage in order; the hook's steps are functions of their own.
+#[allow(clippy::too_many_lines)]
 pub fn evaluate(
     source_label: &str,
     source: &mut dyn FrameSource,
@@ -301,6 +367,8 @@ pub fn evaluate(
         return Err(no_truth());
     }
     let mut truths = true_grips(&logs);
+    let mut hook = new_hook(config, methods.len(), logs.len())?;
+    let mut crane_free_at_s = f64::NEG_INFINITY;
 
     let mut methods: Vec<MethodState> = methods.into_iter().map(MethodState::new).collect();
     let mut tracker = SortTracker::new(config.tracker);
@@ -355,7 +423,7 @@ pub fn evaluate(
         track_ms.push(ms_since(started));
 
         for method in &mut methods {
-            method.run_frame(
+            let grip = method.run_frame(
                 &frame,
                 &instances,
                 &tracks.per_instance,
@@ -363,6 +431,13 @@ pub fn evaluate(
                 config,
                 hooks,
             )?;
+            if let Some(h) = hook.as_mut()
+                && let Some((target, tracks)) = grip
+                && frame.stamp_s >= crane_free_at_s
+            {
+                hook_grip(h, source, source_label, method, &target, &tracks)?;
+                crane_free_at_s = frame.stamp_s + h.cycle_s;
+            }
         }
     }
 
@@ -389,7 +464,56 @@ pub fn evaluate(
         frames,
         source_ms: percentile_stat(&mut source_ms),
         methods,
+        hook,
     })
+}
+
+/// The `--hook` report to fill, when the crane hook grips; checks its settings.
+fn new_hook(
+    config: &EvalConfig,
+    methods: usize,
+    logs: usize,
+) -> Result<Option<HookReport>, EvalError> {
+    Ok(match config.hook_cycle_s {
+        None => None,
+        Some(cycle_s) if !(cycle_s.is_finite() && cycle_s > 0.0) => {
+            return Err(EvalError::BadHookCycle { cycle_s });
+        }
+        Some(_) if methods != 1 => return Err(EvalError::HookNeedsOneMethod { methods }),
+        Some(cycle_s) => Some(HookReport {
+            cycle_s,
+            logs_at_start: logs as u64,
+            logs_left: logs as u64,
+            ..HookReport::default()
+        }),
+    })
+}
+
+/// `--hook`: the crane closes at `target`; the lifted logs are counted and forgotten.
+fn hook_grip(
+    h: &mut HookReport,
+    source: &mut dyn FrameSource,
+    source_label: &str,
+    method: &mut MethodState,
+    target: &GripTarget,
+    tracks: &[TrackId],
+) -> Result<(), EvalError> {
+    let report = source
+        .execute_grip(target)
+        .ok_or_else(|| EvalError::NoCrane {
+            source_label: source_label.to_owned(),
+        })?;
+    h.grips += 1;
+    h.bundle_grips += u64::from(tracks.len() > 1);
+    match report.outcome {
+        GripOutcome::Gripped { log_ids } => {
+            h.logs_lifted += log_ids.len() as u64;
+            method.estimator.forget(tracks);
+        }
+        GripOutcome::Missed { .. } => h.missed += 1,
+    }
+    h.logs_left = report.logs_left as u64;
+    Ok(())
 }
 
 fn ms_since(started: Instant) -> f64 {

@@ -130,6 +130,42 @@ pub struct MethodReport {
     /// within one reported sigma, per axis (about 68 % when the sigmas are calibrated).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_one_sigma: Option<WithinSigma>,
+    /// For a method that proposes bundle grips: how many, how big, how many would hold.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bundles: Option<BundleReport>,
+}
+
+/// The bundle grips a method proposed (frames whose proposal was a bundle), judged against the
+/// true logs with the crane hook's test (`sim::crane::frustum_held`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BundleReport {
+    /// Frames whose proposal was a bundle.
+    pub proposed: u64,
+    /// Mean logs per proposed bundle.
+    pub mean_logs: f64,
+    /// Share of the proposed bundles whose placement holds as many true logs as it has members
+    /// (world frame, SLAM pose).
+    pub all_held_pct: f64,
+    /// The same with the placement taken into the machine's frame (SLAM drift removed).
+    pub all_held_machine_pct: f64,
+}
+
+/// `eval --hook`: the crane hook grips what the method proposes, as an operator approving every
+/// proposal the edge judges graspable would, and counts the logs lifted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HookReport {
+    /// Capture time one grip takes (s): no new grip before it has passed.
+    pub cycle_s: f64,
+    /// Grips attempted.
+    pub grips: u64,
+    /// Of them, bundle grips.
+    pub bundle_grips: u64,
+    /// Logs lifted in all.
+    pub logs_lifted: u64,
+    /// Grips that lifted nothing.
+    pub missed: u64,
+    pub logs_at_start: u64,
+    pub logs_left: u64,
 }
 
 /// Calibration of a method's reported uncertainty.
@@ -153,6 +189,9 @@ pub struct EvalReport {
     pub source_ms: StageMs,
     /// By method name.
     pub methods: BTreeMap<String, MethodReport>,
+    /// With `--hook`: what the crane lifted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hook: Option<HookReport>,
 }
 
 /// The paper's field results for one experiment (METHOD.md, "Headline numbers").
@@ -314,6 +353,25 @@ impl EvalReport {
             );
         }
         self.push_method_notes(&mut out);
+        if let Some(h) = &self.hook {
+            let _ = writeln!(
+                out,
+                "hook ({} s a grip): {} grips ({} bundles), {} logs lifted ({:.2} a grip), {} \
+                 missed; logs {} at the start, {} left",
+                h.cycle_s,
+                h.grips,
+                h.bundle_grips,
+                h.logs_lifted,
+                if h.grips > 0 {
+                    h.logs_lifted as f64 / h.grips as f64
+                } else {
+                    0.0
+                },
+                h.missed,
+                h.logs_at_start,
+                h.logs_left
+            );
+        }
         if let (Some(p), Some(f)) = (self.methods.get("paper"), self.methods.get("fused"))
             && f.accuracy.estimates > 0
         {
@@ -380,6 +438,14 @@ impl EvalReport {
                     "{name}, errors within one reported sigma (machine frame, {} proposals): \
                      radial {:.1} %, axial {:.1} %, vertical {:.1} %",
                     c.estimates, c.radial_pct, c.axial_pct, c.vertical_pct
+                );
+            }
+            if let Some(b) = &m.bundles {
+                let _ = writeln!(
+                    out,
+                    "{name}, bundle grips proposed: {} ({:.2} logs each), holding every member \
+                     {:.1} % (machine frame {:.1} %)",
+                    b.proposed, b.mean_logs, b.all_held_pct, b.all_held_machine_pct
                 );
             }
             let skips: Vec<String> = m.skips.iter().map(|(k, v)| format!("{k} {v}")).collect();

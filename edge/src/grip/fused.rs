@@ -26,13 +26,14 @@
 //!
 //! What it does not do yet: bundle grips (several logs at once).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::hash::{BuildHasherDefault, Hasher};
 use std::sync::OnceLock;
 
-use loggrip_common::graspable::{Grapple, WORLD_UP, frustum_centroid_from_small_end_m};
+use loggrip_common::graspable::{Frustum, Grapple, WORLD_UP, frustum_centroid_from_small_end_m};
 use nalgebra::{Isometry3, Matrix3, Point3, Unit, Vector3, Vector6};
 
+use super::bundle::{self, BundleConfig};
 use super::cone_fit::{ConeFit, ConeFitConfig, ConeFitError, FitPoint, ShapePriors, fit_cone_with};
 use super::ground::{GroundConfig, SplitMix, fit_plane};
 use super::{GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipReason};
@@ -92,6 +93,8 @@ pub struct FusedConfig {
     /// Default: Japanese cedar, 0.8-2 cm per metre in diameter (docs/simulator.md). `None`: the
     /// taper as measured.
     pub nominal_taper: Option<[f64; 2]>,
+    /// Bundle grips around the proposed log and its neighbours (`None`: single logs only).
+    pub bundles: Option<BundleConfig>,
 }
 
 impl Default for FusedConfig {
@@ -121,6 +124,7 @@ impl Default for FusedConfig {
             max_axis_tilt_rad: 0.15,
             max_taper: 0.02,
             nominal_taper: Some([0.007, 0.002]),
+            bundles: Some(BundleConfig::default()),
         }
     }
 }
@@ -446,6 +450,9 @@ fn voxel_key(p: &Point3<f64>, inv_voxel: f64) -> u64 {
 pub struct FusedEstimator {
     config: FusedConfig,
     tracks: HashMap<TrackId, TrackModel>,
+    /// The last modelled estimate of each track seen in the last frames, with the frame and
+    /// whether it was certain (bundle partners and obstacles; ordered, so runs repeat).
+    recent: BTreeMap<TrackId, (u64, GripEstimate, bool)>,
     points: Vec<Point3<f64>>,
     /// Per pixel, 1 + the index of the instance whose mask covers it (0: none; overlaps: the last).
     labels: Vec<u16>,
@@ -506,6 +513,13 @@ impl GripEstimator for FusedEstimator {
     /// long enough to matter here.)
     fn proposable(&self, e: &GripEstimate) -> bool {
         e.candidate && certain(e, &self.config)
+    }
+
+    fn forget(&mut self, tracks: &[TrackId]) {
+        for t in tracks {
+            self.tracks.remove(t);
+            self.recent.remove(t);
+        }
     }
 
     #[allow(clippy::too_many_lines)]
@@ -624,6 +638,22 @@ impl GripEstimator for FusedEstimator {
             let model = self.tracks.entry(track.track_id).or_default();
             if track.new_track {
                 model.reset();
+            }
+            // A log this frame sees through is gone (lifted, or a misfit): start again, even
+            // when the new points happen to lie on the old model's surface (the log that
+            // rested on a lifted one touches its old bottom).
+            if let Some(fit) = &model.fit {
+                let [s0, s1] = fit.s_range_m;
+                let old = LogModel {
+                    small_end: fit.axis_point(s0),
+                    large_end: fit.axis_point(s1),
+                    small_radius_m: fit.radius_at_m(s0),
+                    large_radius_m: fit.radius_at_m(s1),
+                    ends_seen: [false, false],
+                };
+                if vanished(&old, input) {
+                    model.reset();
+                }
             }
             if let Some(fit) = &model.fit {
                 let mut residuals: Vec<f64> = kept
@@ -784,8 +814,117 @@ impl GripEstimator for FusedEstimator {
             })
             .collect();
         out.proposed = super::select_proposal(&proposable, &config.selection, &mut out.skips);
+
+        // 7. Bundles around the proposal: its neighbours in the same layer, from this frame or
+        // remembered from the last frames (a static log's model stays valid, and a pile's
+        // neighbours are seldom detected in the same frame). A neighbour needs a seasoned
+        // model, not a certain one: its sigmas enter the bundle's probability.
+        if let Some(bundles) = &config.bundles {
+            for (i, e) in out.estimates.iter().enumerate() {
+                if let Some(track) = e.track_id
+                    && e.log_model.is_some()
+                {
+                    let seasoned = !unseasoned.contains(&i) && e.sigma_m.is_some();
+                    self.recent
+                        .insert(track, (frame_index, e.clone(), seasoned));
+                }
+            }
+            // Forget what is too old, and what this frame sees through: a log lifted (or a
+            // misfit) since.
+            self.recent.retain(|_, (seen, e, _)| {
+                frame_index.saturating_sub(*seen) <= bundles.memory_frames
+                    && (*seen == frame_index || !e.log_model.is_some_and(|m| vanished(&m, input)))
+            });
+            let proposed_track = out.proposal().and_then(|e| e.track_id);
+            if let Some(proposed_track) = proposed_track {
+                let here: Vec<TrackId> = out.estimates.iter().filter_map(|e| e.track_id).collect();
+                let mut pool: Vec<GripEstimate> = out
+                    .estimates
+                    .iter()
+                    .enumerate()
+                    .map(|(i, e)| GripEstimate {
+                        candidate: e.candidate && !unseasoned.contains(&i) && e.sigma_m.is_some(),
+                        ..e.clone()
+                    })
+                    .collect();
+                pool.extend(
+                    self.recent
+                        .iter()
+                        .filter(|(t, (_, _, sure))| *sure && !here.contains(t))
+                        .map(|(_, (_, e, _))| GripEstimate {
+                            candidate: true,
+                            ..e.clone()
+                        }),
+                );
+                let obstacles: Vec<(TrackId, Frustum)> = self
+                    .recent
+                    .iter()
+                    .filter_map(|(t, (_, e, _))| {
+                        let m = e.log_model?;
+                        Some((
+                            *t,
+                            Frustum {
+                                small_end: m.small_end,
+                                large_end: m.large_end,
+                                small_radius_m: m.small_radius_m,
+                                large_radius_m: m.large_radius_m,
+                            },
+                        ))
+                    })
+                    .collect();
+                let camera = Point3::from(pose.translation.vector);
+                out.bundles = bundle::find_bundles(
+                    &pool,
+                    &|e| e.candidate,
+                    &obstacles,
+                    &camera,
+                    &config.grapple,
+                    bundles,
+                );
+                out.proposed_bundle = bundle::bundle_for(
+                    &out.bundles,
+                    proposed_track,
+                    &|range_m| config.selection.in_range(range_m),
+                    bundles,
+                );
+            }
+        }
         out
     }
+}
+
+/// Whether this frame sees through where `model` should be: at most of the samples along the
+/// log (inside it, above the axis) that the image shows, the measured depth lies well beyond
+/// the model's.
+fn vanished(model: &LogModel, input: &GripInput<'_>) -> bool {
+    /// Farther than the model by this much (m): 2.5 sigma of stereo noise at 5 m.
+    const THROUGH_M: f64 = 0.2;
+    const SAMPLES: usize = 9;
+    let camera_from_world = input.frame.world_from_camera.inverse();
+    let k = &input.frame.intrinsics;
+    let (mut seen, mut through) = (0_usize, 0_usize);
+    for i in 0..SAMPLES {
+        let t = (i as f64 + 0.5) / SAMPLES as f64;
+        let radius_m = model.small_radius_m + (model.large_radius_m - model.small_radius_m) * t;
+        // Inside the log, half a radius above the axis: the ray to it meets the log's surface
+        // first (nearer) from anywhere above, even with the radius misjudged.
+        let top =
+            model.small_end + (model.large_end - model.small_end) * t + WORLD_UP * (radius_m / 2.0);
+        let p = camera_from_world * top;
+        let Some((u, v)) = k.project(&p) else {
+            continue;
+        };
+        if !(u >= 0.0 && v >= 0.0 && u < f64::from(k.width) && v < f64::from(k.height)) {
+            continue;
+        }
+        let pixel = v as u32 * k.width + u as u32;
+        let Some(depth_m) = input.cloud.depth_at(pixel) else {
+            continue;
+        };
+        seen += 1;
+        through += usize::from(depth_m > p.z + THROUGH_M);
+    }
+    seen >= 3 && 2 * through > seen
 }
 
 /// Whether `e`'s grasp probability and sigmas pass `config`'s thresholds.
@@ -1046,7 +1185,7 @@ pub fn grasp_probability(grapple: &Grapple, radius_m: f64, sigmas: [f64; 4]) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frame::{CameraIntrinsics, Instance, LogTruth};
+    use crate::frame::{CameraIntrinsics, Frame, Instance, LogTruth};
     use crate::grip::estimate_frame;
     use crate::grip::synthetic::{self, Scene};
     use crate::track::TrackedInstance;
@@ -1193,6 +1332,125 @@ mod tests {
         assert!(estimator.fused_voxels(TrackId(1)) <= FusedConfig::default().max_voxels_per_log);
         assert!(estimator.fused_voxels(TrackId(1)) > 100);
         assert_eq!(estimator.tracked_logs(), 1);
+    }
+
+    /// Renders `logs` seen from 2 m up, 0.35 rad down, with stereo-like noise; every visible log
+    /// tracked as its id.
+    fn view(logs: &[LogTruth], frame: u32) -> (Frame, Vec<Instance>, Vec<Option<TrackedInstance>>) {
+        let scene = Scene {
+            intrinsics: intrinsics(),
+            world_from_camera: synthetic::camera_pose(Point3::new(0.0, 0.0, 2.0), 0.0, 0.35),
+            logs: logs.to_vec(),
+            ground: true,
+        };
+        let mut rendered = synthetic::render(&scene, u64::from(frame));
+        add_noise(&mut rendered.frame.depth_m, 560.0, 300 + u64::from(frame));
+        let tracks = rendered
+            .instance_log
+            .iter()
+            .enumerate()
+            .map(|(i, &l)| Some(track(i, u64::from(logs[l].id), frame)))
+            .collect();
+        (rendered.frame, rendered.instances, tracks)
+    }
+
+    fn cloud_of(frame: &Frame) -> DepthCloud<'_> {
+        DepthCloud::from_frame(frame).expect("cloud")
+    }
+
+    fn model_of(log: &LogTruth) -> LogModel {
+        LogModel {
+            small_end: log.small_end,
+            large_end: log.large_end,
+            small_radius_m: log.small_diameter_m / 2.0,
+            large_radius_m: log.large_diameter_m / 2.0,
+            ends_seen: [true, true],
+        }
+    }
+
+    #[test]
+    fn a_log_that_is_gone_is_seen_through_and_an_occluded_one_is_not() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let log = synthetic::log_on_ground(1, (4.5, 0.0), half_pi, 4.0, 0.26, 0.3);
+        let model = model_of(&log);
+        let (frame, instances, tracks) = view(&[log], 0);
+        let input = GripInput {
+            frame: &frame,
+            instances: &instances,
+            tracks: &tracks,
+            cloud: cloud_of(&frame),
+        };
+        assert!(!vanished(&model, &input), "the log is there");
+        let (frame, instances, tracks) = view(&[], 1);
+        let input = GripInput {
+            frame: &frame,
+            instances: &instances,
+            tracks: &tracks,
+            cloud: cloud_of(&frame),
+        };
+        assert!(vanished(&model, &input), "the log was lifted");
+        // A log in front hides where the model is: not evidence that it is gone.
+        let wall = synthetic::log_on_ground(2, (3.2, 0.0), half_pi, 6.0, 0.9, 0.9);
+        let (frame, instances, tracks) = view(&[wall], 2);
+        let input = GripInput {
+            frame: &frame,
+            instances: &instances,
+            tracks: &tracks,
+            cloud: cloud_of(&frame),
+        };
+        assert!(!vanished(&model, &input), "occluded, not gone");
+    }
+
+    #[test]
+    fn two_logs_side_by_side_become_a_bundle_and_a_lifted_pair_is_forgotten() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        // Two 4 m logs of 26-30 cm, touching, broadside 4.3 and 4.6 m away.
+        let near = synthetic::log_on_ground(1, (4.3, 0.0), half_pi, 4.0, 0.26, 0.3);
+        let far = synthetic::log_on_ground(2, (4.6, 0.0), half_pi, 4.0, 0.26, 0.3);
+        let mut estimator = FusedEstimator::new(FusedConfig::default());
+        let mut last = GripOutput::default();
+        for frame in 0..10_u32 {
+            let (f, instances, tracks) = view(&[near, far], frame);
+            last = estimate_frame(&mut estimator, &f, &instances, &tracks);
+        }
+        let proposal = last.proposal().expect("a proposal");
+        assert_eq!(proposal.track_id, Some(TrackId(1)), "the nearer log");
+        let Some(b) = last.proposed_bundle.map(|i| &last.bundles[i]) else {
+            panic!("no bundle proposed: {:?}", last.bundles);
+        };
+        let mut members = b.track_ids.clone();
+        members.sort();
+        assert_eq!(members, vec![TrackId(1), TrackId(2)]);
+        assert!(b.grasp_probability >= 0.9);
+        // The crane's own test, against the true logs: both are held.
+        let target = crate::sim::crane::GripTarget::from_estimate(
+            b.grip_point_in_world,
+            b.axis_in_world.into_inner(),
+        )
+        .expect("target");
+        for log in [&near, &far] {
+            assert!(
+                crate::sim::crane::frustum_held(&target, &log.frustum()),
+                "log {} not held by {b:?}",
+                log.id
+            );
+        }
+        // Without bundles the same frames propose the single log.
+        let mut single = FusedEstimator::new(FusedConfig {
+            bundles: None,
+            ..FusedConfig::default()
+        });
+        for frame in 0..10_u32 {
+            let (f, instances, tracks) = view(&[near, far], frame);
+            last = estimate_frame(&mut single, &f, &instances, &tracks);
+        }
+        assert!(last.proposal().is_some() && last.bundles.is_empty());
+        // Lifted: forgotten.
+        estimator.forget(&[TrackId(1), TrackId(2)]);
+        assert_eq!(estimator.tracked_logs(), 0);
+        let (f, instances, tracks) = view(&[], 11);
+        let out = estimate_frame(&mut estimator, &f, &instances, &tracks);
+        assert!(out.bundles.is_empty() && out.proposal().is_none());
     }
 
     #[test]

@@ -26,6 +26,7 @@
 //! - [`synthetic`] renders ideal log scenes (cylinders on a ground plane) for tests and the
 //!   benchmark.
 
+pub mod bundle;
 pub mod cone_fit;
 pub mod fused;
 pub mod ground;
@@ -249,6 +250,10 @@ pub struct GripOutput {
     pub proposed: Option<usize>,
     /// What was skipped this frame, and why.
     pub skips: SkipCounts,
+    /// Grips around several adjacent logs at once (the fused method with bundles on).
+    pub bundles: Vec<bundle::BundleEstimate>,
+    /// Index into `bundles` of the bundle to grip instead of the proposed single log.
+    pub proposed_bundle: Option<usize>,
 }
 
 impl GripOutput {
@@ -280,6 +285,11 @@ pub trait GripEstimator {
     /// run again. Every candidate by default.
     fn proposable(&self, e: &GripEstimate) -> bool {
         e.candidate
+    }
+    /// The logs of `tracks` were lifted: drop what the method remembers of them. Nothing by
+    /// default (a method without memory).
+    fn forget(&mut self, tracks: &[TrackId]) {
+        let _ = tracks;
     }
 }
 

@@ -1,5 +1,6 @@
-//! The crane hook: execute a grip at a target pose; the world removes the log if (and only if)
-//! the target has the true log inside the grapple's graspable range, and reports the result.
+//! The crane hook: execute a grip at a target pose; the world removes every log the target has
+//! inside the grapple's graspable range (one, or several for a bundle grip, or two logs so thin
+//! and close that one grip holds both), and reports the result: the hook counts the logs lifted.
 //!
 //! The graspable-range test is a plain function `fn(&GripTarget, &LogTruth) -> bool`
 //! ([`GraspTest`]); the default, [`default_grasp_test`], is `loggrip_common::graspable`
@@ -8,7 +9,7 @@
 //! station must lie on the log, give or take half the arm width: a grapple closing beyond a log's
 //! end holds nothing (the paper's verdict ignores this; a crane cannot).
 
-use loggrip_common::graspable::{self, Grapple, GraspClass};
+use loggrip_common::graspable::{self, Frustum, Grapple, GraspClass};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use super::world::World;
@@ -69,8 +70,8 @@ pub type GraspTest = fn(&GripTarget, &LogTruth) -> bool;
 /// What a grip did.
 #[derive(Clone, Debug, PartialEq)]
 pub enum GripOutcome {
-    /// The log was gripped and removed from the world.
-    Gripped { log_id: u16 },
+    /// The logs held (nearest the grapple centre first), removed from the world.
+    Gripped { log_ids: Vec<u16> },
     /// Nothing was gripped; `nearest_log_id` is the log whose axis passes closest to the
     /// target (`None` when the world has no logs left).
     Missed {
@@ -89,9 +90,13 @@ pub struct GripReport {
 /// `loggrip_common::graspable`'s verdict is `Graspable` and the grip station lies on the log
 /// (within half the arm width beyond an end).
 pub fn default_grasp_test(target: &GripTarget, log: &LogTruth) -> bool {
+    frustum_held(target, &log.frustum())
+}
+
+/// [`default_grasp_test`] for a log given as a frustum.
+pub fn frustum_held(target: &GripTarget, f: &Frustum) -> bool {
     let grapple = Grapple::default();
-    let f = log.frustum();
-    let Some(section) = graspable::cross_section_in_grapple(&target.world_from_grapple_pose(), &f)
+    let Some(section) = graspable::cross_section_in_grapple(&target.world_from_grapple_pose(), f)
     else {
         return false;
     };
@@ -104,10 +109,9 @@ pub fn default_grasp_test(target: &GripTarget, log: &LogTruth) -> bool {
     on_log && grapple.verdict(&section).class == GraspClass::Graspable
 }
 
-/// Executes a grip: among the logs that `test` says are held, removes the one whose
-/// cross-section centre is nearest the grapple centre.
+/// Executes a grip: removes every log that `test` says is held, and counts them.
 pub fn execute_grip(world: &mut World, target: &GripTarget, test: GraspTest) -> GripReport {
-    let mut held: Option<(u16, f64)> = None;
+    let mut held: Vec<(u16, f64)> = Vec::new();
     let mut nearest: Option<(u16, f64)> = None;
     for log in &world.logs {
         let t = &log.truth;
@@ -115,19 +119,23 @@ pub fn execute_grip(world: &mut World, target: &GripTarget, test: GraspTest) -> 
         if nearest.is_none_or(|(_, best)| d < best) {
             nearest = Some((t.id, d));
         }
-        if test(target, t) && held.is_none_or(|(_, best)| d < best) {
-            held = Some((t.id, d));
+        if test(target, t) {
+            held.push((t.id, d));
         }
     }
-    let outcome = match held {
-        Some((id, _)) => {
-            world.remove_log(id);
-            GripOutcome::Gripped { log_id: id }
-        }
-        None => GripOutcome::Missed {
+    held.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let outcome = if held.is_empty() {
+        GripOutcome::Missed {
             nearest_log_id: nearest.map(|n| n.0),
             distance_m: nearest.map_or(f64::INFINITY, |n| n.1),
-        },
+        }
+    } else {
+        for (id, _) in &held {
+            world.remove_log(*id);
+        }
+        GripOutcome::Gripped {
+            log_ids: held.into_iter().map(|(id, _)| id).collect(),
+        }
     };
     GripReport {
         outcome,
@@ -201,6 +209,68 @@ mod tests {
         assert!(GripTarget::from_estimate(Point3::origin(), Vector3::z()).is_none());
     }
 
+    /// Bundles of the dense pile's bottom layer, placed from the true logs as if the fused
+    /// method had modelled them perfectly: the hook lifts every member.
+    #[test]
+    fn a_bundle_grip_on_the_pile_lifts_every_member() {
+        use crate::grip::bundle::{BundleConfig, find_bundles};
+        use crate::grip::fused::LogModel;
+        use crate::grip::tests::estimate;
+
+        let s = scenario::dense();
+        let mut world = World::build(&s, &RoutePath::new(&s.route), 1);
+        let bottom: Vec<LogTruth> = world
+            .logs
+            .iter()
+            .map(|l| l.truth)
+            .filter(|t| f64::midpoint(t.small_end.z, t.large_end.z) < 0.3)
+            .collect();
+        assert!(bottom.len() >= 5, "{}", bottom.len());
+        let estimates: Vec<_> = bottom
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let mut e = estimate(i, 4.0, true);
+                e.log_model = Some(LogModel {
+                    small_end: t.small_end,
+                    large_end: t.large_end,
+                    small_radius_m: t.small_diameter_m / 2.0,
+                    large_radius_m: t.large_diameter_m / 2.0,
+                    ends_seen: [true, true],
+                });
+                e.sigma_m = Some([0.02, 0.05, 0.01]);
+                e
+            })
+            .collect();
+        let bundles = find_bundles(
+            &estimates,
+            &|_| true,
+            &[],
+            &Point3::new(0.0, -4.6, 2.0),
+            &Grapple::default(),
+            &BundleConfig::default(),
+        );
+        assert!(!bundles.is_empty(), "no bundle in the pile's bottom layer");
+        let b = &bundles[0];
+        let target = GripTarget::from_estimate(b.grip_point_in_world, b.axis_in_world.into_inner())
+            .expect("target");
+        let before = world.logs.len();
+        let report = execute_grip(&mut world, &target, default_grasp_test);
+        let GripOutcome::Gripped { log_ids } = &report.outcome else {
+            panic!("missed: {:?} ({b:?})", report.outcome);
+        };
+        let members: Vec<u16> = b
+            .track_ids
+            .iter()
+            .map(|t| bottom[t.0 as usize].id)
+            .collect();
+        for id in &members {
+            assert!(log_ids.contains(id), "{log_ids:?} lacks member {id}");
+        }
+        assert_eq!(report.logs_left, before - log_ids.len());
+        assert!(log_ids.len() >= 2);
+    }
+
     #[test]
     fn executing_a_grip_removes_the_log_only_when_graspable() {
         let s = scenario::sparse();
@@ -222,7 +292,7 @@ mod tests {
         assert_eq!(report.logs_left, 5);
         let hit = GripTarget::level(true_grip_point(&target_log).unwrap(), axis);
         let report = execute_grip(&mut world, &hit, default_grasp_test);
-        assert_eq!(report.outcome, GripOutcome::Gripped { log_id: 3 });
+        assert_eq!(report.outcome, GripOutcome::Gripped { log_ids: vec![3] });
         assert_eq!(report.logs_left, 4);
         assert!(world.logs.iter().all(|l| l.truth.id != 3));
         assert_eq!(world.version, 1);
