@@ -425,9 +425,7 @@ fn iterate(
     if inliers < config.min_points.max(8) {
         return Err(ConeFitError::Diverged);
     }
-    s_in.sort_by(f64::total_cmp);
-    let pick = |q: f64| s_in[((s_in.len() - 1) as f64 * q).round() as usize];
-    let s_range_m = [pick(0.005), pick(0.995)];
+    let s_range_m = super::quantiles(&mut s_in, [0.005, 0.995]);
     let radius_ok = [s_range_m[0], s_range_m[1]].iter().all(|&s| {
         let r = state.r0 + state.k * s;
         (config.min_radius_m..=config.max_radius_m).contains(&r)

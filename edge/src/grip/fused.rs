@@ -317,15 +317,20 @@ fn smoothed_point(
     if n < 5 {
         return Some(centre);
     }
+    // At most 16 values: an insertion sort beats a general selection here.
     let window = &mut depths[..n];
-    let (below, upper, _) = window.select_nth_unstable_by(n / 2, f64::total_cmp);
-    let upper = *upper;
+    for i in 1..n {
+        let mut j = i;
+        while j > 0 && window[j - 1].total_cmp(&window[j]).is_gt() {
+            window.swap(j - 1, j);
+            j -= 1;
+        }
+    }
+    let upper = window[n / 2];
     let z = if n % 2 == 1 {
         upper
     } else {
-        // The largest of the lower half.
-        let lower = below.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        0.5 * (lower + upper)
+        0.5 * (window[n / 2 - 1] + upper)
     };
     Some(Point3::from(centre.coords * (z / centre.z)))
 }
@@ -350,9 +355,8 @@ fn silhouette_radius_m(
     if side.len() < 50 {
         return None;
     }
-    side.sort_by(f64::total_cmp);
-    let pick = |q: f64| side[((side.len() - 1) as f64 * q).round() as usize];
-    let r = 0.5 * (pick(0.98) - pick(0.02));
+    let [low, high] = super::quantiles(&mut side, [0.02, 0.98]);
+    let r = 0.5 * (high - low);
     (r > 0.02 && r < 0.8).then_some(r)
 }
 
@@ -419,9 +423,7 @@ impl TrackModel {
         if s.len() < 20 {
             return None;
         }
-        s.sort_by(f64::total_cmp);
-        let pick = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
-        Some([pick(0.005), pick(0.995)])
+        Some(super::quantiles(&mut s, [0.005, 0.995]))
     }
 
     /// The voxel means as fit points, at most `max` (evenly spread).

@@ -293,6 +293,25 @@ pub trait GripEstimator {
     }
 }
 
+/// The values at quantiles `qs` (`qs[0] <= qs[1]`, in 0..=1) of `values`, nearest rank
+/// (`round((len - 1) q)`), by selection rather than a sort (reorders `values`; NaN for none).
+pub(crate) fn quantiles(values: &mut [f64], qs: [f64; 2]) -> [f64; 2] {
+    let n = values.len();
+    if n == 0 {
+        return [f64::NAN; 2];
+    }
+    let rank = |q: f64| (((n - 1) as f64 * q).round() as usize).min(n - 1);
+    let (lo, hi) = (rank(qs[0]), rank(qs[1]));
+    let (below, high, _) = values.select_nth_unstable_by(hi, f64::total_cmp);
+    let high = *high;
+    let low = if lo == hi {
+        high
+    } else {
+        *below.select_nth_unstable_by(lo, f64::total_cmp).1
+    };
+    [low, high]
+}
+
 /// Builds the [`GripInput`] and runs `estimator` on it; a frame that fails the frame-level checks
 /// comes back as [`GripOutput::skipped_frame`].
 pub fn estimate_frame(
