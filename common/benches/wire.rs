@@ -71,15 +71,7 @@ fn candidate(k: u64) -> GripCandidate {
         range_m: 4.2,
         grasp: GraspVerdict {
             verdict: GraspClass::Graspable,
-            conditions: GraspConditions {
-                a_left_arm: true,
-                b_right_arm: true,
-                c_opening: true,
-                d_height: true,
-                e_sweep: true,
-                f_roll: true,
-                g_yaw: true,
-            },
+            conditions: GraspConditions::ALL,
             probability: Some(0.93),
         },
         uncertainty: Some(GripUncertainty {

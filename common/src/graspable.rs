@@ -287,6 +287,17 @@ pub struct GraspConditions {
 }
 
 impl GraspConditions {
+    /// Every condition held.
+    pub const ALL: Self = Self {
+        a_left_arm: true,
+        b_right_arm: true,
+        c_opening: true,
+        d_height: true,
+        e_sweep: true,
+        f_roll: true,
+        g_yaw: true,
+    };
+
     /// `P_in`: all of A..G.
     pub fn all(&self) -> bool {
         self.a_left_arm

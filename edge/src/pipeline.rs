@@ -18,7 +18,8 @@ use crate::control::Choices;
 use crate::frame::{Frame, Instance, SegmentError, Segmenter};
 use crate::grip::bundle::BundleEstimate;
 use crate::grip::{
-    GripEstimate, GripEstimator, SelectionConfig, SkipCounts, estimate_frame, select_proposal,
+    GripEstimate, GripEstimator, GripOutput, SelectionConfig, SkipCounts, estimate_frame,
+    select_proposal,
 };
 use crate::track::{SortTracker, TrackFrame, TrackerConfig};
 use crate::view::{ViewProducts, Views};
@@ -124,7 +125,7 @@ impl Pipeline {
     /// log or rejected a member.
     fn push_bundles(
         &mut self,
-        grips: &crate::grip::GripOutput,
+        grips: &GripOutput,
         candidates: &mut Vec<GripCandidate>,
     ) -> Option<CandidateId> {
         let proposed_bundle = grips.proposed_bundle.filter(|&b| {
@@ -354,16 +355,6 @@ fn bundle_candidate(
     ttl_ms: u32,
 ) -> GripCandidate {
     let sigma = bundle.sigma_m;
-    // Every member's centre is in P_in at the nominal placement (else no bundle).
-    let all = GraspConditions {
-        a_left_arm: true,
-        b_right_arm: true,
-        c_opening: true,
-        d_height: true,
-        e_sweep: true,
-        f_roll: true,
-        g_yaw: true,
-    };
     GripCandidate {
         id,
         track_ids: bundle.track_ids.clone(),
@@ -372,9 +363,10 @@ fn bundle_candidate(
         grip_axis_world_m: Some(bundle.centre_of_gravity_in_world.coords.into()),
         axis_world: bundle.axis_in_world.into_inner().into(),
         range_m: bundle.range_m as f32,
+        // Every member's centre is in P_in at the nominal placement (else no bundle).
         grasp: GraspVerdict {
             verdict: GraspClass::Graspable,
-            conditions: all,
+            conditions: GraspConditions::ALL,
             probability: Some(bundle.grasp_probability as f32),
         },
         uncertainty: Some(GripUncertainty {
@@ -394,12 +386,7 @@ pub(crate) fn self_verdict(grapple: &Grapple, estimate: &GripEstimate) -> GraspV
     let axis: Vector3<f64> = estimate.axis_in_world.into_inner();
     let log = if let Some(model) = &estimate.log_model {
         // The method's own model of the whole log.
-        Frustum {
-            small_end: model.small_end,
-            large_end: model.large_end,
-            small_radius_m: model.small_radius_m,
-            large_radius_m: model.large_radius_m,
-        }
+        model.frustum()
     } else {
         // The paper's: a cylinder around the visible points.
         let half_length_m = (estimate.extent_m[0] / 2.0).max(0.05);

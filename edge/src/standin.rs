@@ -82,15 +82,7 @@ impl StandIn {
                 range_m: range_m as f32,
                 grasp: GraspVerdict {
                     verdict: GraspClass::Graspable,
-                    conditions: GraspConditions {
-                        a_left_arm: true,
-                        b_right_arm: true,
-                        c_opening: true,
-                        d_height: true,
-                        e_sweep: true,
-                        f_roll: true,
-                        g_yaw: true,
-                    },
+                    conditions: GraspConditions::ALL,
                     probability: None,
                 },
                 uncertainty: None,

@@ -122,15 +122,7 @@ fn detections() -> Detections {
 }
 
 fn candidates() -> GripCandidates {
-    let all = GraspConditions {
-        a_left_arm: true,
-        b_right_arm: true,
-        c_opening: true,
-        d_height: true,
-        e_sweep: true,
-        f_roll: true,
-        g_yaw: true,
-    };
+    let all = GraspConditions::ALL;
     GripCandidates {
         frame_id: 5,
         capture_time_ns: loggrip_common::protocol::unix_now_ns(),

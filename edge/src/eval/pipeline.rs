@@ -193,7 +193,7 @@ impl MethodState {
 
     /// The grip stage of one frame: estimate, write the lines, score the proposal and the
     /// candidates. Returns the grip an operator approving every proposal the edge judges
-    /// graspable would make (and whether it is a bundle).
+    /// graspable would make, with the tracks it grips (several for a bundle).
     fn run_frame(
         &mut self,
         frame: &Frame,

@@ -1,11 +1,11 @@
 //! Bundle grips: one grip around two or more adjacent, near-parallel logs (the paper's future
 //! work, "grip several logs at once"; issue 8).
 //!
-//! Input: the fused method's certain candidates of one frame, each with its whole-log model
-//! (a truncated cone) and its one-sigma errors. Two logs are *adjacent* when their axes are
+//! Input: the fused method's candidates with a seasoned whole-log model (a truncated cone) and
+//! one-sigma errors, this frame's or remembered. Two logs are *adjacent* when their axes are
 //! near-parallel, lie side by side (the gap between their surfaces, across the axes, is small),
-//! rest in the same layer (axis heights close) and overlap along the axis by at least the
-//! grapple's arm width twice over. A bundle is a chain of adjacent logs in lateral order, up to
+//! rest in the same layer (axis heights close) and overlap along the axis by at least
+//! [`BundleConfig::min_overlap_m`]. A bundle is a chain of adjacent logs in lateral order, up to
 //! [`BundleConfig::max_logs`].
 //!
 //! Placement: the grapple's centre goes above the bundle's combined centre of gravity (the
@@ -30,6 +30,7 @@ use loggrip_common::graspable::{self, CrossSection, Frustum, Grapple};
 use nalgebra::{Point3, Unit, Vector3};
 
 use super::GripEstimate;
+use super::ground::SplitMix;
 use crate::track::TrackId;
 
 /// When logs count as one bundle.
@@ -49,8 +50,8 @@ pub struct BundleConfig {
     pub min_overlap_m: f64,
     /// Lowest grasp probability of a proposed bundle.
     pub min_grasp_probability: f64,
-    /// Frames a certain log's model is remembered as a partner (a static log's model stays
-    /// valid; a log lifted meanwhile is forgotten after this many frames).
+    /// Frames a log's model is remembered as a partner (a static log's model stays valid; a log
+    /// lifted meanwhile is forgotten when a frame sees through it, or after this many frames).
     pub memory_frames: u64,
 }
 
@@ -75,7 +76,7 @@ pub struct BundleEstimate {
     pub track_ids: Vec<TrackId>,
     /// The largest member sigma along radial, axial and vertical (m).
     pub sigma_m: [f64; 3],
-    /// The grapple's centre: on the bundle's top surface above its centre of gravity.
+    /// The grapple's centre: above the bundle's centre of gravity, at its top surface or lower.
     pub grip_point_in_world: Point3<f64>,
     /// The combined centre of gravity.
     pub centre_of_gravity_in_world: Point3<f64>,
@@ -91,13 +92,7 @@ pub struct BundleEstimate {
 
 /// A member's model as a frustum.
 fn frustum(e: &GripEstimate) -> Option<Frustum> {
-    let m = e.log_model?;
-    Some(Frustum {
-        small_end: m.small_end,
-        large_end: m.large_end,
-        small_radius_m: m.small_radius_m,
-        large_radius_m: m.large_radius_m,
-    })
+    e.log_model.map(|m| m.frustum())
 }
 
 /// Volume of a frustum (m³).
@@ -140,19 +135,11 @@ fn adjacent(a: &Frustum, b: &Frustum, config: &BundleConfig) -> bool {
     step_m <= config.max_layer_step_m && gap_m <= config.max_gap_m && gap_m >= -0.05
 }
 
-/// Fixed standard-normal samples for the bundle probability (independent per member).
+/// A fixed standard-normal sample for the bundle probability (Box-Muller on two `SplitMix` draws).
 fn normal(seed: u64) -> f64 {
-    // SplitMix64 and Box-Muller: deterministic, no allocation.
-    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut next = || {
-        z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut x = z;
-        x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        x ^ (x >> 31)
-    };
-    let a = ((next() >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
-    let b = (next() >> 11) as f64 / (1u64 << 53) as f64;
+    let mut rng = SplitMix(seed.wrapping_add(0x9E37_79B9_7F4A_7C15));
+    let a = ((rng.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+    let b = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
     (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
 }
 
@@ -224,10 +211,18 @@ fn place(
     // under the jaws' upper limit (D: y < H/2): the depth of the most probable placement, the
     // shallowest of equals. The nominal placement must hold every member, and the samples
     // decide the probability.
+    // Per sample, per member: its four normal draws (radial, vertical, roll, yaw), drawn once
+    // for every depth.
+    let draws: Vec<[f64; 4]> = (0..SAMPLES)
+        .flat_map(|k| {
+            (0..sections.len() as u64)
+                .map(move |m| std::array::from_fn(|j| normal(k * 64 + m * 4 + j as u64)))
+        })
+        .collect();
     let all_in = |depth_m: f64, k: u64, perturb: bool| {
         sections.iter().enumerate().all(|(m, (s, sigma))| {
-            let seed = k * 64 + m as u64 * 4;
-            let n = |j: u64| if perturb { normal(seed + j) } else { 0.0 };
+            let row = &draws[k as usize * sections.len() + m];
+            let n = |j: usize| if perturb { row[j] } else { 0.0 };
             let x = s.centre_in_grapple.x + sigma[0] * n(0);
             let y = s.centre_in_grapple.y + depth_m + sigma[2] * n(1);
             // Angle errors: the sigmas across over the half length along which they act.

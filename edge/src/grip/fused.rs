@@ -24,7 +24,8 @@
 //!    estimates whose grasp probability is at least `min_grasp_probability` and whose sigmas are
 //!    within `max_sigma_m`.
 //!
-//! What it does not do yet: bundle grips (several logs at once).
+//! 7. **Bundle grips** ([`super::bundle`]): around the proposal and its side-by-side neighbours,
+//!    this frame's or remembered (`recent`), when the grapple holds them all.
 
 use std::collections::{BTreeMap, HashMap};
 use std::hash::{BuildHasherDefault, Hasher};
@@ -139,6 +140,18 @@ pub struct LogModel {
     /// Whether the small and the large end were seen (else placed at the nominal length, or,
     /// with neither seen, the model spans only what was observed).
     pub ends_seen: [bool; 2],
+}
+
+impl LogModel {
+    /// The model as `loggrip_common::graspable` describes a log.
+    pub fn frustum(&self) -> Frustum {
+        Frustum {
+            small_end: self.small_end,
+            large_end: self.large_end,
+            small_radius_m: self.small_radius_m,
+            large_radius_m: self.large_radius_m,
+        }
+    }
 }
 
 /// Uncertainty every estimate has across the log (radial, vertical; m): pose jitter, the voxel
@@ -453,7 +466,7 @@ pub struct FusedEstimator {
     config: FusedConfig,
     tracks: HashMap<TrackId, TrackModel>,
     /// The last modelled estimate of each track seen in the last frames, with the frame and
-    /// whether it was certain (bundle partners and obstacles; ordered, so runs repeat).
+    /// whether it was seasoned (bundle partners and obstacles; ordered, so runs repeat).
     recent: BTreeMap<TrackId, (u64, GripEstimate, bool)>,
     points: Vec<Point3<f64>>,
     /// Per pixel, 1 + the index of the instance whose mask covers it (0: none; overlaps: the last).
@@ -852,7 +865,7 @@ impl GripEstimator for FusedEstimator {
                 pool.extend(
                     self.recent
                         .iter()
-                        .filter(|(t, (_, _, sure))| *sure && !here.contains(t))
+                        .filter(|(t, (_, _, seasoned))| *seasoned && !here.contains(t))
                         .map(|(_, (_, e, _))| GripEstimate {
                             candidate: true,
                             ..e.clone()
@@ -861,18 +874,7 @@ impl GripEstimator for FusedEstimator {
                 let obstacles: Vec<(TrackId, Frustum)> = self
                     .recent
                     .iter()
-                    .filter_map(|(t, (_, e, _))| {
-                        let m = e.log_model?;
-                        Some((
-                            *t,
-                            Frustum {
-                                small_end: m.small_end,
-                                large_end: m.large_end,
-                                small_radius_m: m.small_radius_m,
-                                large_radius_m: m.large_radius_m,
-                            },
-                        ))
-                    })
+                    .filter_map(|(t, (_, e, _))| Some((*t, e.log_model?.frustum())))
                     .collect();
                 let camera = Point3::from(pose.translation.vector);
                 out.bundles = bundle::find_bundles(
@@ -1361,11 +1363,12 @@ mod tests {
     }
 
     fn model_of(log: &LogTruth) -> LogModel {
+        let f = log.frustum();
         LogModel {
-            small_end: log.small_end,
-            large_end: log.large_end,
-            small_radius_m: log.small_diameter_m / 2.0,
-            large_radius_m: log.large_diameter_m / 2.0,
+            small_end: f.small_end,
+            large_end: f.large_end,
+            small_radius_m: f.small_radius_m,
+            large_radius_m: f.large_radius_m,
             ends_seen: [true, true],
         }
     }
@@ -1375,32 +1378,22 @@ mod tests {
         let half_pi = std::f64::consts::FRAC_PI_2;
         let log = synthetic::log_on_ground(1, (4.5, 0.0), half_pi, 4.0, 0.26, 0.3);
         let model = model_of(&log);
-        let (frame, instances, tracks) = view(&[log], 0);
-        let input = GripInput {
-            frame: &frame,
-            instances: &instances,
-            tracks: &tracks,
-            cloud: cloud_of(&frame),
+        // Whether frame `index` of `logs` sees through the model.
+        let seen_through = |logs: &[LogTruth], index: u32| {
+            let (frame, instances, tracks) = view(logs, index);
+            let input = GripInput {
+                frame: &frame,
+                instances: &instances,
+                tracks: &tracks,
+                cloud: cloud_of(&frame),
+            };
+            vanished(&model, &input)
         };
-        assert!(!vanished(&model, &input), "the log is there");
-        let (frame, instances, tracks) = view(&[], 1);
-        let input = GripInput {
-            frame: &frame,
-            instances: &instances,
-            tracks: &tracks,
-            cloud: cloud_of(&frame),
-        };
-        assert!(vanished(&model, &input), "the log was lifted");
+        assert!(!seen_through(&[log], 0), "the log is there");
+        assert!(seen_through(&[], 1), "the log was lifted");
         // A log in front hides where the model is: not evidence that it is gone.
         let wall = synthetic::log_on_ground(2, (3.2, 0.0), half_pi, 6.0, 0.9, 0.9);
-        let (frame, instances, tracks) = view(&[wall], 2);
-        let input = GripInput {
-            frame: &frame,
-            instances: &instances,
-            tracks: &tracks,
-            cloud: cloud_of(&frame),
-        };
-        assert!(!vanished(&model, &input), "occluded, not gone");
+        assert!(!seen_through(&[wall], 2), "occluded, not gone");
     }
 
     #[test]
