@@ -108,6 +108,11 @@ pub struct EstimateLine {
     /// for the scored estimates (candidates and proposals).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<[f64; 3]>,
+    /// The same error in the machine frame: the estimate taken back into the camera through
+    /// the frame's SLAM pose and out through the true pose (SLAM drift removed), when the
+    /// source knows the true pose.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub machine_error: Option<[f64; 3]>,
 }
 
 impl EstimateLine {
@@ -127,6 +132,7 @@ impl EstimateLine {
             grasp_probability: e.grasp_probability,
             ends_seen: e.log_model.map(|m| m.ends_seen),
             error: None,
+            machine_error: None,
         }
     }
 }
@@ -227,9 +233,19 @@ impl MethodState {
             } else {
                 None
             };
+            let machine_error = match &true_from_slam {
+                Some(correction) if scored => estimate_error(
+                    &(correction * e.grip_point_in_world),
+                    &(correction * e.axis_in_world.into_inner()),
+                    truths,
+                    &config.grapple,
+                ),
+                _ => None,
+            };
             if let Some(sink) = hooks.estimates.as_mut() {
                 let mut line = EstimateLine::new(frame, self.estimator.name(), e, proposed);
                 line.error = error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
+                line.machine_error = machine_error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
                 write_line(&mut **sink, &line)?;
             }
             if !scored {
@@ -244,15 +260,8 @@ impl MethodState {
                     Some(error) => self.proposals.add(error),
                     None => self.unscored += 1,
                 }
-                if let Some(correction) = &true_from_slam
-                    && let Some(machine) = estimate_error(
-                        &(correction * e.grip_point_in_world),
-                        &(correction * e.axis_in_world.into_inner()),
-                        truths,
-                        &config.grapple,
-                    )
-                {
-                    self.proposals_machine.add(&machine);
+                if let Some(machine) = &machine_error {
+                    self.proposals_machine.add(machine);
                     if let Some(sigma) = e.sigma_m {
                         self.sigma_checked += 1;
                         let errs = [machine.radial_m, machine.axial_m, machine.vertical_m];

@@ -345,6 +345,13 @@ impl EvalReport {
             self.source, self.frames, self.segmenter, self.source_ms.median, self.source_ms.p95
         );
         push_table(&mut out, &rows);
+        let _ = writeln!(
+            out,
+            "(world frame: the estimates as made, through the SLAM poses; machine frame: each \
+             taken back into the camera through its SLAM pose and out through the true pose, \
+             which removes the drift, as the paper did for its unorganized run by measuring \
+             the chassis with a total station)"
+        );
         if paper.is_some() {
             let _ = writeln!(
                 out,

@@ -295,18 +295,24 @@ fn iterate(
     config: &ConeFitConfig,
 ) -> Result<(State, ConeFit), ConeFitError> {
     let mut abs_res: Vec<f64> = Vec::with_capacity(points.len());
+    let mut along: Vec<(f64, f64, f64)> = Vec::with_capacity(points.len());
     let mut sigma = 0.05;
     let mut hessian = Matrix6::zeros();
     let mut basis = perpendicular_basis(&state.d);
     for iteration in 0..config.max_iterations.max(1) {
         basis = perpendicular_basis(&state.d);
         let [e1, e2] = basis;
+        // Each point's position along the axis, distance from it and residual, once.
         abs_res.clear();
-        abs_res.extend(
-            points
-                .iter()
-                .map(|p| residual(&state.c, &state.d, state.r0, state.k, &p.point).abs()),
-        );
+        along.clear();
+        for p in points {
+            let w = p.point - state.c;
+            let s = w.dot(&state.d);
+            let rho = (w - state.d * s).norm();
+            let r = rho - (state.r0 + state.k * s);
+            abs_res.push(r.abs());
+            along.push((s, rho, r));
+        }
         sigma = (1.4826 * median(&mut abs_res)).clamp(0.003, 0.2);
         let mut h = Matrix6::zeros();
         let mut g = Vector6::zeros();
@@ -314,23 +320,17 @@ fn iterate(
         // not independent: the stereo noise is correlated within a frame).
         let mut h_cov = Matrix6::zeros();
         let s_mid = {
-            let mut s: Vec<f64> = points
-                .iter()
-                .map(|p| (p.point - state.c).dot(&state.d))
-                .collect();
-            median(&mut s)
+            abs_res.clear();
+            abs_res.extend(along.iter().map(|&(s, _, _)| s));
+            median(&mut abs_res)
         };
         let (mut s_lo, mut s_hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for p in points {
-            let w = p.point - state.c;
-            let s = w.dot(&state.d);
-            let q = w - state.d * s;
-            let rho = q.norm();
+        for (p, &(s, rho, r)) in points.iter().zip(&along) {
             if rho < 1e-9 {
                 continue;
             }
-            let n = q / rho;
-            let r = rho - (state.r0 + state.k * s);
+            let w = p.point - state.c;
+            let n = (w - state.d * s) / rho;
             let cauchy = 1.0 / (1.0 + (r / (2.5 * sigma)).powi(2));
             let weight = p.weight * cauchy;
             if r.abs() < 3.0 * sigma {
@@ -345,9 +345,21 @@ fn iterate(
                 -1.0,
                 -s,
             );
-            h += j * j.transpose() * weight;
+            // Both matrices are symmetric: the upper triangle here, mirrored below.
+            for a in 0..6 {
+                for b in a..6 {
+                    let jj = j[a] * j[b];
+                    h[(a, b)] += jj * weight;
+                    h_cov[(a, b)] += jj * cauchy;
+                }
+            }
             g += j * (r * weight);
-            h_cov += j * j.transpose() * cauchy;
+        }
+        for a in 0..6 {
+            for b in 0..a {
+                h[(a, b)] = h[(b, a)];
+                h_cov[(a, b)] = h_cov[(b, a)];
+            }
         }
         // The data's weight is in units of 1/sigma^2 once divided by the residual variance; the
         // priors are added in the same units.

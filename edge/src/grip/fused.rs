@@ -173,7 +173,9 @@ const END_PROBE_M: f64 = 0.25;
 struct Voxel {
     sum: Vector3<f64>,
     count: u32,
-    last_frame: u64,
+    /// The frame index that last observed it, its low 32 bits (ages are compared in `u32`, so
+    /// they hold for 2^32 frames, 9 years at 15 Hz; 32 bytes a voxel, not 40).
+    last_frame: u32,
 }
 
 /// A fast hasher for packed voxel keys (splitmix finaliser).
@@ -307,38 +309,42 @@ fn smoothed_point(
 ) -> Option<Point3<f64>> {
     let (u, v) = (pixel % width, pixel / width);
     let centre = cloud.point_at(u, v)?;
-    let mut depths = [0.0f64; 16];
+    // Unused slots stay infinite, so they sort to the end.
+    let mut depths = [f64::INFINITY; 16];
     let mut n = 0;
-    for dv in [-3i32, -1, 1, 3] {
-        for du in [-3i32, -1, 1, 3] {
-            let (Some(uu), Some(vv)) = (u.checked_add_signed(du), v.checked_add_signed(dv)) else {
-                continue;
-            };
-            if uu >= width {
-                continue;
+    let mut take = |neighbour: usize| {
+        if labels.get(neighbour) == Some(&label)
+            && let Some(z) = cloud.depth_at(neighbour as u32)
+        {
+            depths[n] = z;
+            n += 1;
+        }
+    };
+    let (u_us, v_us, w_us) = (u as usize, v as usize, width as usize);
+    if u_us >= 3 && v_us >= 3 && u_us + 3 < w_us {
+        // Inside the image's left, top and right margins (the common case).
+        for row in [v_us - 3, v_us - 1, v_us + 1, v_us + 3] {
+            let at = row * w_us + u_us;
+            for neighbour in [at - 3, at - 1, at + 1, at + 3] {
+                take(neighbour);
             }
-            let neighbour = (vv * width + uu) as usize;
-            if labels.get(neighbour) != Some(&label) {
-                continue;
-            }
-            if let Some(z) = cloud.depth_at(neighbour as u32) {
-                depths[n] = z;
-                n += 1;
+        }
+    } else {
+        for dv in [-3i32, -1, 1, 3] {
+            for du in [-3i32, -1, 1, 3] {
+                if let (Some(uu), Some(vv)) = (u.checked_add_signed(du), v.checked_add_signed(dv))
+                    && uu < width
+                {
+                    take((vv * width + uu) as usize);
+                }
             }
         }
     }
     if n < 5 {
         return Some(centre);
     }
-    // At most 16 values: an insertion sort beats a general selection here.
-    let window = &mut depths[..n];
-    for i in 1..n {
-        let mut j = i;
-        while j > 0 && window[j - 1].total_cmp(&window[j]).is_gt() {
-            window.swap(j - 1, j);
-            j -= 1;
-        }
-    }
+    sort16(&mut depths);
+    let window = &depths[..n];
     let upper = window[n / 2];
     let z = if n % 2 == 1 {
         upper
@@ -348,10 +354,92 @@ fn smoothed_point(
     Some(Point3::from(centre.coords * (z / centre.z)))
 }
 
+/// Sorts 16 values that are not NaN, ascending: Batcher's odd-even merge sort, 63
+/// compare-exchanges written out, so the values stay in registers and no branch depends on the
+/// data (several times faster than an insertion sort on the depth windows).
+fn sort16(v: &mut [f64; 16]) {
+    macro_rules! network {
+        ($(($a:literal, $b:literal)),* $(,)?) => {
+            $(
+                let (x, y) = (v[$a], v[$b]);
+                v[$a] = if y < x { y } else { x };
+                v[$b] = if y < x { x } else { y };
+            )*
+        };
+    }
+    network!(
+        (0, 1),
+        (2, 3),
+        (4, 5),
+        (6, 7),
+        (8, 9),
+        (10, 11),
+        (12, 13),
+        (14, 15),
+        (0, 2),
+        (1, 3),
+        (4, 6),
+        (5, 7),
+        (8, 10),
+        (9, 11),
+        (12, 14),
+        (13, 15),
+        (1, 2),
+        (5, 6),
+        (9, 10),
+        (13, 14),
+        (0, 4),
+        (1, 5),
+        (2, 6),
+        (3, 7),
+        (8, 12),
+        (9, 13),
+        (10, 14),
+        (11, 15),
+        (2, 4),
+        (3, 5),
+        (10, 12),
+        (11, 13),
+        (1, 2),
+        (3, 4),
+        (5, 6),
+        (9, 10),
+        (11, 12),
+        (13, 14),
+        (0, 8),
+        (1, 9),
+        (2, 10),
+        (3, 11),
+        (4, 12),
+        (5, 13),
+        (6, 14),
+        (7, 15),
+        (4, 8),
+        (5, 9),
+        (6, 10),
+        (7, 11),
+        (2, 4),
+        (3, 5),
+        (6, 8),
+        (7, 9),
+        (10, 12),
+        (11, 13),
+        (1, 2),
+        (3, 4),
+        (5, 6),
+        (7, 8),
+        (9, 10),
+        (11, 12),
+        (13, 14),
+    );
+}
+
 /// Half the width of `points` across `axis` and the line of sight, measured over the middle of
 /// the log (2nd to 98th percentile, so stray pixels do not widen it): the silhouette radius.
+/// `along` holds each point's position along the fit's axis (`fit.s_of`).
 fn silhouette_radius_m(
     points: &[Point3<f64>],
+    along: &[f64],
     fit: &ConeFit,
     camera_in_world: &Point3<f64>,
     s_window: (f64, f64),
@@ -362,8 +450,9 @@ fn silhouette_radius_m(
     let across = axis.cross(&sight).try_normalize(1e-9)?;
     let mut side: Vec<f64> = points
         .iter()
-        .filter(|p| (s_window.0..s_window.1).contains(&fit.s_of(p)))
-        .map(|p| (p - fit.point_on_axis).dot(&across))
+        .zip(along)
+        .filter(|(_, s)| (s_window.0..s_window.1).contains(*s))
+        .map(|(p, _)| (p - fit.point_on_axis).dot(&across))
         .collect();
     if side.len() < 50 {
         return None;
@@ -386,6 +475,7 @@ impl TrackModel {
     fn add(&mut self, points: &[Point3<f64>], frame: u64, config: &FusedConfig) {
         let inv = 1.0 / config.voxel_m;
         let cap = config.voxel_count_cap.max(1);
+        let frame32 = frame as u32;
         for p in points {
             let key = voxel_key(p, inv);
             let voxel = self.voxels.entry(key).or_default();
@@ -395,21 +485,22 @@ impl TrackModel {
             }
             voxel.sum += p.coords;
             voxel.count += 1;
-            voxel.last_frame = frame;
+            voxel.last_frame = frame32;
         }
         self.last_frame = frame;
         self.frames += 1;
-        let too_old = |v: &Voxel| frame.saturating_sub(v.last_frame) > config.max_voxel_age_frames;
+        let age = |v: &Voxel| u64::from(frame32.saturating_sub(v.last_frame));
+        let too_old = |v: &Voxel| age(v) > config.max_voxel_age_frames;
         if frame.is_multiple_of(30) || self.voxels.len() > config.max_voxels_per_log {
             self.voxels.retain(|_, v| !too_old(v));
         }
         if self.voxels.len() > config.max_voxels_per_log {
             // Keep the most recently seen, then the most observed (ties: by key, so the result
             // does not depend on the hash map's order).
-            let mut order: Vec<(u64, u32, u64)> = self
+            let mut order: Vec<(std::cmp::Reverse<u64>, u32, u64)> = self
                 .voxels
                 .iter()
-                .map(|(k, v)| (v.last_frame, v.count, *k))
+                .map(|(k, v)| (std::cmp::Reverse(age(v)), v.count, *k))
                 .collect();
             order.sort_unstable_by(|a, b| b.cmp(a));
             for (_, _, key) in &order[config.max_voxels_per_log..] {
@@ -686,19 +777,18 @@ impl GripEstimator for FusedEstimator {
             if let Some(fit) = &model.fit {
                 let [s0, s1] = fit.s_range_m;
                 let mid = 0.5 * (s0 + s1);
-                if let Some(r) =
-                    silhouette_radius_m(&kept, fit, &camera_in_world, (mid - 1.0, mid + 1.0))
-                {
+                let along: Vec<f64> = kept.iter().map(|p| fit.s_of(p)).collect();
+                let silhouette =
+                    |window| silhouette_radius_m(&kept, &along, fit, &camera_in_world, window);
+                if let Some(r) = silhouette((mid - 1.0, mid + 1.0)) {
                     if model.silhouette_radii_m.len() == SILHOUETTES {
                         model.silhouette_radii_m.pop_front();
                     }
                     model.silhouette_radii_m.push_back(r);
                 }
                 // The taper from the two halves (each 1.25 m, their centres 1.75 m apart).
-                let lower =
-                    silhouette_radius_m(&kept, fit, &camera_in_world, (mid - 1.5, mid - 0.25));
-                let upper =
-                    silhouette_radius_m(&kept, fit, &camera_in_world, (mid + 0.25, mid + 1.5));
+                let lower = silhouette((mid - 1.5, mid - 0.25));
+                let upper = silhouette((mid + 0.25, mid + 1.5));
                 if let (Some(a), Some(b)) = (lower, upper)
                     && s1 - s0 > 3.0
                 {
@@ -1464,6 +1554,29 @@ mod tests {
         e.grasp_probability = Some(0.99);
         e.candidate = false;
         assert!(!estimator.proposable(&e));
+    }
+
+    #[test]
+    fn the_sorting_network_sorts_any_window() {
+        // A network that sorts every 0-1 input sorts every input (the 0-1 principle).
+        for bits in 0..=u16::MAX {
+            let mut values: [f64; 16] = std::array::from_fn(|i| f64::from((bits >> i) & 1));
+            sort16(&mut values);
+            assert!(values.is_sorted(), "0-1 input {bits:#06x}");
+        }
+        let mut rng = SplitMix(11);
+        for trial in 0..2000 {
+            let n = trial % 17;
+            let mut values = [f64::INFINITY; 16];
+            for v in values.iter_mut().take(n) {
+                // Few distinct values, so ties are common.
+                *v = 4.0 + (rng.next_u64() % 7) as f64 * 0.01;
+            }
+            let mut expected = values;
+            expected.sort_by(f64::total_cmp);
+            sort16(&mut values);
+            assert_eq!(values, expected, "window of {n}");
+        }
     }
 
     #[test]
