@@ -5,7 +5,8 @@
 //!
 //! Targets (issue 4): grip estimation median <= 3 ms per frame on the 2-core development machine
 //! (the paper: 35 ms on an i9-10900K), tracking <= 0.5 ms per frame; the fused method (issue 8)
-//! at most 5 ms more than the paper's. The scene is
+//! at most 5 ms more than the paper's, judged on the two timed in turn frame by frame
+//! (`fused minus paper, paired`). The scene is
 //! `grip::synthetic::sixteen_logs()`: exact depth from a ray-cast, every log a grip candidate, so
 //! every mask is processed. Plain `std::time::Instant` timing (no criterion: not a dependency).
 
@@ -99,7 +100,7 @@ fn main() {
     let paper_summary = summarise(samples);
     report("grip estimation (paper)", runs, &paper_summary, 3.0);
 
-    bench_fused(&rendered, &tracks, paper_summary.median);
+    bench_fused(&rendered, &tracks);
 
     // Tracking: the 16 boxes drifting and jittering over a long sequence, one update per frame.
     let base: Vec<BoxPx> = rendered
@@ -151,13 +152,12 @@ fn main() {
 /// The fused method on the frame of the paper's benchmark (issue 8: at most 5 ms more than the
 /// paper's). The frame is fed again and again with a rising index, so every log's voxel map
 /// fills up and every log is fitted each frame: the steady state of a drive-by, 16 candidates at
-/// once.
-fn bench_fused(
-    rendered: &synthetic::Rendered,
-    tracks: &[Option<TrackedInstance>],
-    paper_median_ms: f64,
-) {
+/// once. The two methods are timed in turn, paper then fused, frame by frame, and the goal is
+/// judged on the median of those paired differences: a shared VM's speed drifts by half
+/// between runs, and pairing keeps that drift out of the difference.
+fn bench_fused(rendered: &synthetic::Rendered, tracks: &[Option<TrackedInstance>]) {
     let mut fused = FusedEstimator::new(FusedConfig::default());
+    let mut paper = PaperEstimator::default();
     let mut frame = rendered.frame.clone();
     let mut run_fused = |index: u64| {
         frame.index = index;
@@ -178,19 +178,44 @@ fn bench_fused(
         check.proposal().map_or(f64::NAN, |e| e.range_m),
         check.skips.total()
     );
-    let runs = 100;
-    let samples: Vec<Duration> = (0..runs)
-        .map(|i| {
-            let start = Instant::now();
-            black_box(run_fused(31 + i as u64));
-            start.elapsed()
-        })
-        .collect();
+    let runs = 200;
+    let mut paper_samples = Vec::with_capacity(runs);
+    let mut fused_samples = Vec::with_capacity(runs);
+    let mut extra_ms: Vec<f64> = Vec::with_capacity(runs);
+    for i in 0..runs {
+        let start = Instant::now();
+        black_box(grip::estimate_frame(
+            &mut paper,
+            black_box(&rendered.frame),
+            black_box(&rendered.instances),
+            black_box(tracks),
+        ));
+        let paper_time = start.elapsed();
+        let start = Instant::now();
+        black_box(run_fused(31 + i as u64));
+        let fused_time = start.elapsed();
+        extra_ms.push((fused_time.as_secs_f64() - paper_time.as_secs_f64()) * 1e3);
+        paper_samples.push(paper_time);
+        fused_samples.push(fused_time);
+    }
+    let paper_summary = summarise(paper_samples);
+    report("paired: paper", runs, &paper_summary, 3.0);
     report(
-        "grip estimation (fused)",
+        "paired: fused",
         runs,
-        &summarise(samples),
-        paper_median_ms + 5.0,
+        &summarise(fused_samples),
+        paper_summary.median + 5.0,
+    );
+    extra_ms.sort_by(f64::total_cmp);
+    let median = extra_ms[runs / 2];
+    println!(
+        "{:<28} runs {runs:>5}  min {:>7.3} ms  median {:>7.3} ms  p95 {:>7.3} ms  \
+         (target median <= 5 ms: {})",
+        "fused minus paper, paired",
+        extra_ms[0],
+        median,
+        extra_ms[(runs as f64 * 0.95) as usize - 1],
+        if median <= 5.0 { "ok" } else { "OVER TARGET" }
     );
 }
 

@@ -8,6 +8,7 @@ use indicatif::ProgressBar;
 use loggrip_common::graspable::Grapple;
 use loggrip_edge::eval::cli::{EvalArgs, evaluate_args};
 use loggrip_edge::eval::pipeline::{EstimateLine, EvalConfig, EvalError, EvalHooks, evaluate};
+use loggrip_edge::eval::report::MethodReport;
 use loggrip_edge::eval::{ErrorAccumulator, estimate_error, methods, true_grips};
 use loggrip_edge::frame::{CameraIntrinsics, Frame, Instance, LogTruth, SegmentError, Segmenter};
 use loggrip_edge::grip::{SelectionConfig, synthetic};
@@ -201,6 +202,56 @@ fn estimate_lines_recompute_the_figures() {
         assert!((s.rmse_radial_m - a.rmse_m.radial).abs() < 1e-9);
         assert!((s.rmse_yaw_rad - a.rmse_rad.yaw).abs() < 1e-9);
         assert!((s.graspable_pct - a.graspable_pct).abs() < 1e-9);
+
+        check_machine_frame_figures(name, report, &proposed);
+    }
+}
+
+/// The lines' machine-frame errors give the report's machine-frame RMSE and, with the sigmas,
+/// its calibration figures.
+fn check_machine_frame_figures(name: &str, report: &MethodReport, proposed: &[&EstimateLine]) {
+    let machine: Vec<[f64; 3]> = proposed
+        .iter()
+        .map(|l| l.machine_error.expect("the simulator knows the true pose"))
+        .collect();
+    let rms = |axis: usize| {
+        (machine.iter().map(|e| e[axis] * e[axis]).sum::<f64>() / machine.len() as f64).sqrt()
+    };
+    assert!(
+        (rms(0) - report.machine_frame.rmse_m.axial).abs() < 1e-9,
+        "{name}"
+    );
+    assert!(
+        (rms(1) - report.machine_frame.rmse_m.radial).abs() < 1e-9,
+        "{name}"
+    );
+    match &report.within_one_sigma {
+        None => assert_eq!(name, "paper", "only the paper method reports no sigma"),
+        Some(c) => {
+            assert_eq!(c.estimates as usize, proposed.len());
+            // Sigma order: radial, axial, vertical; error order: axial, radial, vertical.
+            let pairs = |axis: usize| {
+                let error_axis = [1, 0, 2][axis];
+                proposed
+                    .iter()
+                    .zip(&machine)
+                    .map(move |(l, e)| (e[error_axis], l.sigma.expect("sigma")[axis]))
+            };
+            for axis in 0..3 {
+                let n = proposed.len() as f64;
+                let within = pairs(axis).filter(|(e, s)| e.abs() <= *s).count() as f64;
+                let within_two = pairs(axis).filter(|(e, s)| e.abs() <= 2.0 * s).count() as f64;
+                let z_rms = (pairs(axis).map(|(e, s)| (e / s).powi(2)).sum::<f64>() / n).sqrt();
+                let pct = [c.radial_pct, c.axial_pct, c.vertical_pct][axis];
+                assert!(
+                    (100.0 * within / n - pct).abs() < 1e-9,
+                    "{name} axis {axis}"
+                );
+                assert!((100.0 * within_two / n - c.within_two_pct[axis]).abs() < 1e-9);
+                assert!((z_rms - c.z_rms[axis]).abs() < 1e-9, "{name} axis {axis}");
+                assert!(c.within_two_pct[axis] >= pct && c.z_rms[axis] > 0.0);
+            }
+        }
     }
 }
 

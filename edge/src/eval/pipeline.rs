@@ -164,6 +164,9 @@ struct MethodState {
     /// (radial, axial, vertical).
     sigma_checked: u64,
     within_sigma: [u64; 3],
+    within_two_sigma: [u64; 3],
+    /// Sums of (error / sigma)^2 per axis.
+    z_squared: [f64; 3],
     candidates: ErrorAccumulator,
     grip_ms: Vec<f64>,
     skips: SkipCounts,
@@ -185,6 +188,8 @@ impl MethodState {
             proposals_machine: ErrorAccumulator::default(),
             sigma_checked: 0,
             within_sigma: [0; 3],
+            within_two_sigma: [0; 3],
+            z_squared: [0.0; 3],
             candidates: ErrorAccumulator::default(),
             grip_ms: Vec::new(),
             skips: SkipCounts::default(),
@@ -265,8 +270,12 @@ impl MethodState {
                     if let Some(sigma) = e.sigma_m {
                         self.sigma_checked += 1;
                         let errs = [machine.radial_m, machine.axial_m, machine.vertical_m];
-                        for ((count, err), s) in self.within_sigma.iter_mut().zip(errs).zip(sigma) {
-                            *count += u64::from(err.abs() <= s);
+                        for (axis, (err, s)) in errs.into_iter().zip(sigma).enumerate() {
+                            self.within_sigma[axis] += u64::from(err.abs() <= s);
+                            self.within_two_sigma[axis] += u64::from(err.abs() <= 2.0 * s);
+                            if s > 0.0 {
+                                self.z_squared[axis] += (err / s).powi(2);
+                            }
                         }
                     }
                 }
@@ -337,6 +346,10 @@ impl MethodState {
                     radial_pct: pct(self.within_sigma[0]),
                     axial_pct: pct(self.within_sigma[1]),
                     vertical_pct: pct(self.within_sigma[2]),
+                    within_two_pct: self.within_two_sigma.map(pct),
+                    z_rms: self
+                        .z_squared
+                        .map(|sum| (sum / self.sigma_checked as f64).sqrt()),
                 }
             }),
             bundles: self.any_bundles.then(|| {

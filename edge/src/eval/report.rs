@@ -12,7 +12,8 @@
 //!                        "skips"* {reason: count},
 //!                        "all_candidates"* {estimates, rmse_m, rmse_rad, ...},
 //!                        "machine_frame"* {same keys}, "within_one_sigma"* {estimates,
-//!                        radial_pct, axial_pct, vertical_pct} (methods with a sigma only)}}}
+//!                        radial_pct, axial_pct, vertical_pct, within_two_pct [3], z_rms [3]}
+//!                        (methods with a sigma only)}}}
 //! ```
 //!
 //! Every number is finite: an experiment without estimates reports zeros and `estimates: 0`.
@@ -175,6 +176,14 @@ pub struct WithinSigma {
     pub radial_pct: f64,
     pub axial_pct: f64,
     pub vertical_pct: f64,
+    /// Share within two sigma (95 % for normal errors), radial / axial / vertical.
+    #[serde(default)]
+    pub within_two_pct: [f64; 3],
+    /// Root mean square of error / sigma, radial / axial / vertical: 1 when the sigmas match
+    /// the errors' spread, above 1 where they are too small. With heavy-tailed errors (most
+    /// small, a few large) it can be near 1 while more than 68 % fall within one sigma.
+    #[serde(default)]
+    pub z_rms: [f64; 3],
 }
 
 /// The result of one `eval` run.
@@ -443,8 +452,18 @@ impl EvalReport {
                 let _ = writeln!(
                     out,
                     "{name}, errors within one reported sigma (machine frame, {} proposals): \
-                     radial {:.1} %, axial {:.1} %, vertical {:.1} %",
-                    c.estimates, c.radial_pct, c.axial_pct, c.vertical_pct
+                     radial {:.1} %, axial {:.1} %, vertical {:.1} %; within two: {:.1} / {:.1} \
+                     / {:.1} %; RMS of error / sigma: {:.2} / {:.2} / {:.2}",
+                    c.estimates,
+                    c.radial_pct,
+                    c.axial_pct,
+                    c.vertical_pct,
+                    c.within_two_pct[0],
+                    c.within_two_pct[1],
+                    c.within_two_pct[2],
+                    c.z_rms[0],
+                    c.z_rms[1],
+                    c.z_rms[2]
                 );
             }
             if let Some(b) = &m.bundles {

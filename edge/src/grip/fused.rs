@@ -1575,7 +1575,11 @@ mod tests {
             let mut expected = values;
             expected.sort_by(f64::total_cmp);
             sort16(&mut values);
-            assert_eq!(values, expected, "window of {n}");
+            assert_eq!(
+                values.map(f64::to_bits),
+                expected.map(f64::to_bits),
+                "window of {n}"
+            );
         }
     }
 
