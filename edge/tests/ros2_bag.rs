@@ -53,7 +53,7 @@ fn strip(v: &mut serde_json::Value) {
     }
 }
 
-/// Same structure and numbers equal to 1e-9 (relative).
+/// Same structure and numbers (in arrays too) equal to 1e-9 (relative).
 fn assert_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
     use serde_json::Value;
     match (a, b) {
@@ -63,6 +63,12 @@ fn assert_close(a: &serde_json::Value, b: &serde_json::Value, at: &str) {
             assert_eq!(kx, ky, "keys at {at}");
             for (k, va) in x {
                 assert_close(va, &y[k], &format!("{at}.{k}"));
+            }
+        }
+        (Value::Array(x), Value::Array(y)) => {
+            assert_eq!(x.len(), y.len(), "length at {at}");
+            for (i, (va, vb)) in x.iter().zip(y).enumerate() {
+                assert_close(va, vb, &format!("{at}[{i}]"));
             }
         }
         (Value::Number(x), Value::Number(y)) => {

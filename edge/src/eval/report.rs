@@ -357,7 +357,7 @@ impl EvalReport {
         let _ = writeln!(
             out,
             "(world frame: the estimates as made, through the SLAM poses; machine frame: each \
-             taken back into the camera through its SLAM pose and out through the true pose, \
+             taken back into the camera through its SLAM pose and out through the true pose,\n \
              which removes the drift, as the paper did for its unorganized run by measuring \
              the chassis with a total station)"
         );
