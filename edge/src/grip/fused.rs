@@ -589,6 +589,7 @@ impl FusedEstimator {
 
 /// Ground samples: world points of pixels no mask covers, on a grid.
 struct GroundSamples {
+    /// Pixel of each sample, in row order (v, then u, ascending).
     uv: Vec<(u32, u32)>,
     points: Vec<Point3<f64>>,
 }
@@ -599,11 +600,17 @@ impl GroundSamples {
             bbox[0].saturating_sub(margin),
             bbox[1].saturating_sub(margin),
         );
-        let (u1, v1) = (bbox[2] + margin, bbox[3] + margin);
-        self.uv
+        let (u1, v1) = (
+            bbox[2].saturating_add(margin),
+            bbox[3].saturating_add(margin),
+        );
+        // The samples are in row order: only the rows v0..=v1 need a look.
+        let first = self.uv.partition_point(|&(_, v)| v < v0);
+        let end = self.uv.partition_point(|&(_, v)| v <= v1).max(first);
+        self.uv[first..end]
             .iter()
-            .zip(&self.points)
-            .filter(|((u, v), _)| (u0..=u1).contains(u) && (v0..=v1).contains(v))
+            .zip(&self.points[first..end])
+            .filter(|((u, _), _)| (u0..=u1).contains(u))
             .map(|(_, p)| *p)
             .collect()
     }
