@@ -238,8 +238,10 @@ impl MethodState {
             } else {
                 None
             };
+            // Needed for a proposal's score and for the estimate lines only.
+            let wanted = proposed || (scored && hooks.estimates.is_some());
             let machine_error = match &true_from_slam {
-                Some(correction) if scored => estimate_error(
+                Some(correction) if wanted => estimate_error(
                     &(correction * e.grip_point_in_world),
                     &(correction * e.axis_in_world.into_inner()),
                     truths,

@@ -294,7 +294,7 @@ fn iterate(
     ground: Option<&GroundPlane>,
     config: &ConeFitConfig,
 ) -> Result<(State, ConeFit), ConeFitError> {
-    let mut abs_res: Vec<f64> = Vec::with_capacity(points.len());
+    let mut scratch: Vec<f64> = Vec::with_capacity(points.len());
     let mut along: Vec<(f64, f64, f64)> = Vec::with_capacity(points.len());
     let mut sigma = 0.05;
     let mut hessian = Matrix6::zeros();
@@ -303,26 +303,26 @@ fn iterate(
         basis = perpendicular_basis(&state.d);
         let [e1, e2] = basis;
         // Each point's position along the axis, distance from it and residual, once.
-        abs_res.clear();
+        scratch.clear();
         along.clear();
         for p in points {
             let w = p.point - state.c;
             let s = w.dot(&state.d);
             let rho = (w - state.d * s).norm();
             let r = rho - (state.r0 + state.k * s);
-            abs_res.push(r.abs());
+            scratch.push(r.abs());
             along.push((s, rho, r));
         }
-        sigma = (1.4826 * median(&mut abs_res)).clamp(0.003, 0.2);
+        sigma = (1.4826 * median(&mut scratch)).clamp(0.003, 0.2);
         let mut h = Matrix6::zeros();
         let mut g = Vector6::zeros();
         // Information for the covariance: one unit per point (a fused voxel's observations are
         // not independent: the stereo noise is correlated within a frame).
         let mut h_cov = Matrix6::zeros();
         let s_mid = {
-            abs_res.clear();
-            abs_res.extend(along.iter().map(|&(s, _, _)| s));
-            median(&mut abs_res)
+            scratch.clear();
+            scratch.extend(along.iter().map(|&(s, _, _)| s));
+            median(&mut scratch)
         };
         let (mut s_lo, mut s_hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for (p, &(s, rho, r)) in points.iter().zip(&along) {
