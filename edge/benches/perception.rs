@@ -6,7 +6,8 @@
 //! Targets (issue 4): grip estimation median <= 3 ms per frame on the 2-core development machine
 //! (the paper: 35 ms on an i9-10900K), tracking <= 0.5 ms per frame; the fused method (issue 8)
 //! at most 5 ms more than the paper's, judged on the two timed in turn frame by frame
-//! (`fused minus paper, paired`). The scene is
+//! (`fused minus paper, paired`), the fused method on its default threads (the machine's
+//! cores; the line `1 thread minus paper` gives the CPU time it adds). The scene is
 //! `grip::synthetic::sixteen_logs()`: exact depth from a ray-cast, every log a grip candidate, so
 //! every mask is processed. Plain `std::time::Instant` timing (no criterion: not a dependency).
 
@@ -54,7 +55,10 @@ fn report(name: &str, runs: usize, s: &SummaryMs, target_ms: f64) {
 
 fn main() {
     let cores = std::thread::available_parallelism().map_or(0, std::num::NonZero::get);
-    println!("machine: nproc = {cores}, single-threaded benchmark");
+    println!(
+        "machine: nproc = {cores}; single-threaded, except the fused method on {cores} threads \
+         (its default) and again on one"
+    );
 
     let scene = synthetic::sixteen_logs();
     let rendered = synthetic::render(&scene, 0);
@@ -156,32 +160,48 @@ fn main() {
 /// judged on the median of those paired differences: a shared VM's speed drifts by half
 /// between runs, and pairing keeps that drift out of the difference.
 fn bench_fused(rendered: &synthetic::Rendered, tracks: &[Option<TrackedInstance>]) {
-    let mut fused = FusedEstimator::new(FusedConfig::default());
+    // The default spreads a frame's logs over the machine's cores; one thread shows the CPU
+    // time the method costs.
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+    let mut spread = FusedEstimator::new(FusedConfig::default());
+    let mut single = FusedEstimator::new(FusedConfig {
+        threads: 1,
+        ..FusedConfig::default()
+    });
     let mut paper = PaperEstimator::default();
     let mut frame = rendered.frame.clone();
-    let mut run_fused = |index: u64| {
+    let mut run = |fused: &mut FusedEstimator, index: u64| {
         frame.index = index;
         grip::estimate_frame(
-            &mut fused,
+            fused,
             black_box(&frame),
             black_box(&rendered.instances),
             black_box(tracks),
         )
     };
     for index in 0..30 {
-        black_box(run_fused(index));
+        black_box(run(&mut spread, index));
+        black_box(run(&mut single, index));
     }
-    let check = run_fused(30);
+    let check = run(&mut spread, 30);
+    let check_single = run(&mut single, 30);
     println!(
-        "fused: {} estimates, proposal at {:.2} m, {} skips",
+        "fused: {} estimates, proposal at {:.2} m, {} skips (one thread: {})",
         check.estimates.len(),
         check.proposal().map_or(f64::NAN, |e| e.range_m),
-        check.skips.total()
+        check.skips.total(),
+        if check.estimates == check_single.estimates {
+            "the same estimates"
+        } else {
+            "OTHER ESTIMATES"
+        }
     );
     let runs = 200;
     let mut paper_samples = Vec::with_capacity(runs);
-    let mut fused_samples = Vec::with_capacity(runs);
-    let mut extra_ms: Vec<f64> = Vec::with_capacity(runs);
+    let mut spread_samples = Vec::with_capacity(runs);
+    let mut single_samples = Vec::with_capacity(runs);
+    let mut spread_extra_ms: Vec<f64> = Vec::with_capacity(runs);
+    let mut single_extra_ms: Vec<f64> = Vec::with_capacity(runs);
     for i in 0..runs {
         let start = Instant::now();
         black_box(grip::estimate_frame(
@@ -192,31 +212,48 @@ fn bench_fused(rendered: &synthetic::Rendered, tracks: &[Option<TrackedInstance>
         ));
         let paper_time = start.elapsed();
         let start = Instant::now();
-        black_box(run_fused(31 + i as u64));
-        let fused_time = start.elapsed();
-        extra_ms.push((fused_time.as_secs_f64() - paper_time.as_secs_f64()) * 1e3);
+        black_box(run(&mut spread, 31 + i as u64));
+        let spread_time = start.elapsed();
+        let start = Instant::now();
+        black_box(run(&mut single, 31 + i as u64));
+        let single_time = start.elapsed();
+        let extra = |t: Duration| (t.as_secs_f64() - paper_time.as_secs_f64()) * 1e3;
+        spread_extra_ms.push(extra(spread_time));
+        single_extra_ms.push(extra(single_time));
         paper_samples.push(paper_time);
-        fused_samples.push(fused_time);
+        spread_samples.push(spread_time);
+        single_samples.push(single_time);
     }
     let paper_summary = summarise(paper_samples);
     report("paired: paper", runs, &paper_summary, 3.0);
     report(
-        "paired: fused",
+        &format!("paired: fused, {cores} threads"),
         runs,
-        &summarise(fused_samples),
+        &summarise(spread_samples),
         paper_summary.median + 5.0,
     );
-    extra_ms.sort_by(f64::total_cmp);
-    let median = extra_ms[runs / 2];
+    let paired = |name: &str, mut extra_ms: Vec<f64>, target: Option<f64>| {
+        extra_ms.sort_by(f64::total_cmp);
+        let median = extra_ms[runs / 2];
+        let verdict = match target {
+            Some(t) if median <= t => format!("(target median <= {t} ms: ok)"),
+            Some(t) => format!("(target median <= {t} ms: OVER TARGET)"),
+            None => "(CPU time: no target)".to_owned(),
+        };
+        println!(
+            "{name:<28} runs {runs:>5}  min {:>7.3} ms  median {:>7.3} ms  p95 {:>7.3} ms  \
+             {verdict}",
+            extra_ms[0],
+            median,
+            extra_ms[(runs as f64 * 0.95) as usize - 1],
+        );
+    };
+    paired("fused minus paper, paired", spread_extra_ms, Some(5.0));
     println!(
-        "{:<28} runs {runs:>5}  min {:>7.3} ms  median {:>7.3} ms  p95 {:>7.3} ms  \
-         (target median <= 5 ms: {})",
-        "fused minus paper, paired",
-        extra_ms[0],
-        median,
-        extra_ms[(runs as f64 * 0.95) as usize - 1],
-        if median <= 5.0 { "ok" } else { "OVER TARGET" }
+        "paired: fused, 1 thread      runs {runs:>5}  median {:>7.3} ms",
+        summarise(single_samples).median
     );
+    paired("1 thread minus paper, paired", single_extra_ms, None);
 }
 
 /// Every instance a candidate: tracked in the previous and this frame.

@@ -36,7 +36,7 @@ use nalgebra::{Isometry3, Matrix3, Point3, Unit, Vector3, Vector6};
 
 use super::bundle::{self, BundleConfig};
 use super::cone_fit::{ConeFit, ConeFitConfig, ConeFitError, FitPoint, ShapePriors, fit_cone_with};
-use super::ground::{GroundConfig, SplitMix, fit_plane};
+use super::ground::{GroundConfig, GroundPlane, SplitMix, fit_plane};
 use super::{GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipReason};
 use crate::cloud::DepthCloud;
 use crate::track::TrackId;
@@ -96,6 +96,9 @@ pub struct FusedConfig {
     pub nominal_taper: Option<[f64; 2]>,
     /// Bundle grips around the proposed log and its neighbours (`None`: single logs only).
     pub bundles: Option<BundleConfig>,
+    /// Threads the logs of a frame are estimated on (0: the machine's cores). The estimates
+    /// are the same on any number.
+    pub threads: usize,
 }
 
 impl Default for FusedConfig {
@@ -126,6 +129,7 @@ impl Default for FusedConfig {
             max_taper: 0.02,
             nominal_taper: Some([0.007, 0.002]),
             bundles: Some(BundleConfig::default()),
+            threads: 0,
         }
     }
 }
@@ -676,231 +680,35 @@ impl GripEstimator for FusedEstimator {
         let global = fit_plane(&samples.points, &config.ground, seed);
         let camera_in_world = Point3::from(pose.translation.vector);
 
+        // 2.-5. Per instance, on up to `threads` threads: each instance works on its own
+        // track's model (taken out of the map meanwhile), so the result does not depend on the
+        // threads.
+        let labels = std::mem::take(&mut self.labels);
+        let context = FrameContext {
+            input,
+            labels: &labels,
+            samples: &samples,
+            global,
+            camera_in_world,
+            seed,
+            config,
+        };
+        let outcomes = self.estimate_instances(&context);
+        self.labels = labels;
         let (mut tried, mut without_depth) = (0_usize, 0_usize);
         // Estimates of logs with too little evidence yet (never proposed).
         let mut unseasoned: Vec<usize> = Vec::new();
-        for (index, instance) in input.instances.iter().enumerate() {
-            let Some(track) = input.track_of(index) else {
-                out.skips.add(SkipReason::NotTracked);
-                continue;
-            };
-            let candidate = track.is_candidate();
-            if !candidate {
-                out.skips.add(SkipReason::NotTrackedInPreviousFrame);
+        for outcome in outcomes {
+            for reason in outcome.skips {
+                out.skips.add(reason);
             }
-            tried += 1;
-            if instance.pixels.is_empty() {
-                out.skips.add(SkipReason::EmptyMask);
-                continue;
-            }
-            // 2. Points under the mask (evenly thinned), world frame, on / off the ground.
-            let step = instance
-                .pixels
-                .len()
-                .div_ceil(config.max_points_per_mask.max(1));
-            let pixels: Vec<u32> = instance.pixels.iter().step_by(step).copied().collect();
-            if pixels.iter().any(|&p| p as usize >= k.pixel_count()) {
-                out.skips.add(SkipReason::MaskOutsideImage);
-                continue;
-            }
-            let label = u16::try_from(index + 1).unwrap_or(u16::MAX);
-            self.points.clear();
-            self.points.extend(
-                pixels
-                    .iter()
-                    .filter_map(|&p| smoothed_point(&input.cloud, &self.labels, label, p, w)),
-            );
-            if self.points.is_empty() {
-                without_depth += 1;
-                out.skips.add(SkipReason::NoDepthUnderMask);
-                continue;
-            }
-            let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
-                .max(instance.bbox_px[3] - instance.bbox_px[1])
-                / 3)
-            .max(40);
-            let local = samples.within(instance.bbox_px, margin);
-            let ground = fit_plane(&local, &config.ground, seed ^ index as u64).or(global);
-            let world: Vec<Point3<f64>> = self.points.iter().map(|p| pose * p).collect();
-            let kept: Vec<Point3<f64>> = match &ground {
-                Some(plane) => {
-                    let raised = world
-                        .iter()
-                        .filter(|p| plane.height_m(p) > config.raised_m)
-                        .count();
-                    if (raised as f64) < config.min_raised_fraction * world.len() as f64 {
-                        out.skips.add(SkipReason::GroundLike);
-                        continue;
-                    }
-                    world
-                        .into_iter()
-                        .filter(|p| {
-                            let z = plane.height_m(p);
-                            z > config.ground_band_m && z < config.max_height_m
-                        })
-                        .collect()
+            tried += usize::from(outcome.tried);
+            without_depth += usize::from(outcome.without_depth);
+            if let Some(estimate) = outcome.estimate {
+                out.estimates.push(estimate);
+                if !outcome.seasoned {
+                    unseasoned.push(out.estimates.len() - 1);
                 }
-                None => world,
-            };
-            if kept.len() < config.cone.min_points {
-                out.skips.add(SkipReason::TooFewPoints);
-                continue;
-            }
-
-            // 3. Fusion.
-            let model = self.tracks.entry(track.track_id).or_default();
-            if track.new_track {
-                model.reset();
-            }
-            // A log this frame sees through is gone (lifted, or a misfit): start again, even
-            // when the new points happen to lie on the old model's surface (the log that
-            // rested on a lifted one touches its old bottom).
-            if let Some(fit) = &model.fit {
-                let [s0, s1] = fit.s_range_m;
-                let old = LogModel {
-                    small_end: fit.axis_point(s0),
-                    large_end: fit.axis_point(s1),
-                    small_radius_m: fit.radius_at_m(s0),
-                    large_radius_m: fit.radius_at_m(s1),
-                    ends_seen: [false, false],
-                };
-                if vanished(&old, input) {
-                    model.reset();
-                }
-            }
-            if let Some(fit) = &model.fit {
-                let mut residuals: Vec<f64> = kept
-                    .iter()
-                    .step_by(kept.len().div_ceil(400).max(1))
-                    .map(|p| fit.residual_m(p).abs())
-                    .collect();
-                let mid = residuals.len() / 2;
-                let (_, median, _) = residuals.select_nth_unstable_by(mid, f64::total_cmp);
-                if *median > config.track_switch_m {
-                    model.reset();
-                }
-            }
-            model.add(&kept, frame_index, &config);
-            if let Some(fit) = &model.fit {
-                let [s0, s1] = fit.s_range_m;
-                let mid = 0.5 * (s0 + s1);
-                let along: Vec<f64> = kept.iter().map(|p| fit.s_of(p)).collect();
-                let silhouette =
-                    |window| silhouette_radius_m(&kept, &along, fit, &camera_in_world, window);
-                if let Some(r) = silhouette((mid - 1.0, mid + 1.0)) {
-                    if model.silhouette_radii_m.len() == SILHOUETTES {
-                        model.silhouette_radii_m.pop_front();
-                    }
-                    model.silhouette_radii_m.push_back(r);
-                }
-                // The taper from the two halves (each 1.25 m, their centres 1.75 m apart).
-                let lower = silhouette((mid - 1.5, mid - 0.25));
-                let upper = silhouette((mid + 0.25, mid + 1.5));
-                if let (Some(a), Some(b)) = (lower, upper)
-                    && s1 - s0 > 3.0
-                {
-                    if model.silhouette_tapers.len() == SILHOUETTES {
-                        model.silhouette_tapers.pop_front();
-                    }
-                    model
-                        .silhouette_tapers
-                        .push_back((b - a) / 1.75 * canonical_sign(&fit.axis));
-                }
-            }
-            if !candidate {
-                continue;
-            }
-
-            // 4. Whole-log model.
-            let fit_points = model.fit_points(1000);
-            let centroid = fit_points
-                .iter()
-                .fold(Vector3::zeros(), |acc, p| acc + p.point.coords)
-                / fit_points.len().max(1) as f64;
-            let towards = centroid - camera_in_world.coords;
-            let start_axis = model.fit.map_or(Vector3::x(), |f| f.axis.into_inner());
-            let (priors, taper_p_wrong) = model.shape_priors(&start_axis, config.nominal_taper);
-            let fit = match fit_cone_with(
-                &fit_points,
-                model.fit.as_ref(),
-                &towards,
-                ground.as_ref(),
-                priors,
-                &config.cone,
-            ) {
-                Ok(fit) => fit,
-                Err(err) => {
-                    model.fit = None;
-                    out.skips.add(match err {
-                        ConeFitError::TooFewPoints { .. } => SkipReason::TooFewPoints,
-                        ConeFitError::Degenerate | ConeFitError::Diverged => {
-                            SkipReason::DegenerateShape
-                        }
-                    });
-                    continue;
-                }
-            };
-            // The extent along the axis from every voxel observed at least twice (the fit saw
-            // a subsample; single hits are mostly noise).
-            let mut fit = fit;
-            if let Some(range) = model.extent_along(&fit) {
-                fit.s_range_m = range;
-            }
-            model.fit = Some(fit);
-            // A standing or steep "log", or a strongly conical one, is a misfit (logs lie on the
-            // ground or on logs, and taper by a centimetre per metre or less).
-            let up = ground.map_or(WORLD_UP, |g| g.normal);
-            if fit.axis.dot(&up).abs() > config.max_axis_tilt_rad.sin()
-                || fit.taper.abs() > config.max_taper
-            {
-                out.skips.add(SkipReason::DegenerateShape);
-                continue;
-            }
-            let seasoned = model.frames >= config.min_frames_fused;
-            observe_ends(model, &fit, &kept, input, pose);
-            let Some(whole) = whole_log(&fit, &model.seen_ends, &config) else {
-                out.skips.add(SkipReason::DegenerateShape);
-                continue;
-            };
-
-            // 5. Grip point and its uncertainty.
-            let Some(grip) = grip_of(&whole, &fit, taper_p_wrong, &config) else {
-                out.skips.add(SkipReason::DegenerateShape);
-                continue;
-            };
-            let camera_from_world = pose.inverse();
-            let grip_in_camera = camera_from_world * grip.point;
-            let mut axis_in_camera = camera_from_world.rotation * fit.axis.into_inner();
-            if axis_in_camera.x < 0.0 || (axis_in_camera.x == 0.0 && axis_in_camera.z < 0.0) {
-                axis_in_camera = -axis_in_camera;
-            }
-            let axis_in_camera = Unit::new_normalize(axis_in_camera);
-            let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
-            out.estimates.push(GripEstimate {
-                instance: index,
-                track_id: Some(track.track_id),
-                candidate,
-                score: instance.score,
-                grip_point_in_camera: grip_in_camera,
-                grip_point_in_world: grip.point,
-                axis_point_in_world: Some(grip.axis_point),
-                axis_in_camera,
-                axis_in_world: pose.rotation * axis_in_camera,
-                range_m: grip_in_camera.coords.norm(),
-                point_count: fit_points.len(),
-                centroid_in_camera: camera_from_world * Point3::from(centroid),
-                centroid_in_world: Point3::from(centroid),
-                extent_m: [
-                    (whole.large_end - whole.small_end).norm(),
-                    2.0 * mean_radius,
-                    2.0 * mean_radius,
-                ],
-                log_model: Some(whole),
-                sigma_m: Some(grip.sigma_m),
-                grasp_probability: Some(grip.probability),
-            });
-            if !seasoned {
-                unseasoned.push(out.estimates.len() - 1);
             }
         }
         if tried > 0 && without_depth == tried {
@@ -992,6 +800,345 @@ impl GripEstimator for FusedEstimator {
         }
         out
     }
+}
+
+/// What [`estimate_instance`] needs of the frame (shared, read-only, by every thread).
+struct FrameContext<'a, 'i> {
+    input: &'a GripInput<'i>,
+    /// Per pixel, 1 + the index of the instance whose mask covers it.
+    labels: &'a [u16],
+    samples: &'a GroundSamples,
+    global: Option<GroundPlane>,
+    camera_in_world: Point3<f64>,
+    /// The frame's seed of the ground fits.
+    seed: u64,
+    config: FusedConfig,
+}
+
+/// What one instance gave: skips, and an estimate when it got that far.
+#[derive(Default)]
+struct InstanceOutcome {
+    skips: Vec<SkipReason>,
+    /// Tracked, so tried.
+    tried: bool,
+    /// Tried, and no point under its mask had depth.
+    without_depth: bool,
+    estimate: Option<GripEstimate>,
+    /// The estimate's model has enough frames of evidence to be proposed.
+    seasoned: bool,
+}
+
+impl FusedEstimator {
+    /// Runs [`estimate_instance`] for every instance of the frame (the result in instance
+    /// order) on up to [`FusedConfig::threads`] threads. Every instance works on its own
+    /// track's model, taken out of the map meanwhile and put back after, so the result is the
+    /// same on any number of threads. With two instances of one track (a tracker never gives
+    /// that) it runs on this thread, in order.
+    fn estimate_instances(&mut self, ctx: &FrameContext<'_, '_>) -> Vec<InstanceOutcome> {
+        let input = ctx.input;
+        let n = input.instances.len();
+        let track_ids: Vec<Option<TrackId>> = (0..n)
+            .map(|i| input.track_of(i).map(|t| t.track_id))
+            .collect();
+        let mut distinct: Vec<TrackId> = track_ids.iter().flatten().copied().collect();
+        distinct.sort_unstable();
+        let unique = distinct.windows(2).all(|w| w[0] != w[1]);
+        let threads = self.threads().min(n);
+        if threads <= 1 || !unique {
+            return (0..n)
+                .map(|index| {
+                    let mut slot = track_ids[index].and_then(|t| self.tracks.remove(&t));
+                    let outcome = estimate_instance(ctx, index, &mut slot, &mut self.points);
+                    if let (Some(t), Some(model)) = (track_ids[index], slot) {
+                        self.tracks.insert(t, model);
+                    }
+                    outcome
+                })
+                .collect();
+        }
+        let jobs: Vec<(usize, Option<TrackModel>)> = (0..n)
+            .map(|index| (index, track_ids[index].and_then(|t| self.tracks.remove(&t))))
+            .collect();
+        let jobs = std::sync::Mutex::new(jobs.into_iter());
+        let work = || {
+            let mut points = Vec::new();
+            let mut done = Vec::new();
+            // A poisoned lock means another worker panicked; the scope raises that panic.
+            while let Some((index, mut slot)) = jobs.lock().ok().and_then(|mut j| j.next()) {
+                let outcome = estimate_instance(ctx, index, &mut slot, &mut points);
+                done.push((index, outcome, slot));
+            }
+            done
+        };
+        let mut done: Vec<(usize, InstanceOutcome, Option<TrackModel>)> =
+            std::thread::scope(|scope| {
+                let helpers: Vec<_> = (1..threads).map(|_| scope.spawn(work)).collect();
+                let mut done = work();
+                for helper in helpers {
+                    match helper.join() {
+                        Ok(more) => done.extend(more),
+                        Err(panic) => std::panic::resume_unwind(panic),
+                    }
+                }
+                done
+            });
+        done.sort_unstable_by_key(|(index, _, _)| *index);
+        done.into_iter()
+            .map(|(index, outcome, slot)| {
+                if let (Some(t), Some(model)) = (track_ids[index], slot) {
+                    self.tracks.insert(t, model);
+                }
+                outcome
+            })
+            .collect()
+    }
+
+    /// The threads the per-instance work runs on.
+    fn threads(&self) -> usize {
+        match self.config.threads {
+            0 => std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+            n => n,
+        }
+    }
+}
+
+/// Steps 2 to 5 for instance `index`: its points, the fusion into its track's model (`slot`:
+/// `None` before the track has one), the whole-log model and the grip. `points` is scratch.
+#[allow(clippy::too_many_lines)]
+fn estimate_instance(
+    ctx: &FrameContext<'_, '_>,
+    index: usize,
+    slot: &mut Option<TrackModel>,
+    points: &mut Vec<Point3<f64>>,
+) -> InstanceOutcome {
+    let mut out = InstanceOutcome::default();
+    let input = ctx.input;
+    let config = ctx.config;
+    let frame = input.frame;
+    let pose = &frame.world_from_camera;
+    let k = frame.intrinsics;
+    let w = k.width;
+    let frame_index = frame.index;
+    let instance = &input.instances[index];
+    let Some(track) = input.track_of(index) else {
+        out.skips.push(SkipReason::NotTracked);
+        return out;
+    };
+    let candidate = track.is_candidate();
+    if !candidate {
+        out.skips.push(SkipReason::NotTrackedInPreviousFrame);
+    }
+    out.tried = true;
+    if instance.pixels.is_empty() {
+        out.skips.push(SkipReason::EmptyMask);
+        return out;
+    }
+    // 2. Points under the mask (evenly thinned), world frame, on / off the ground.
+    let step = instance
+        .pixels
+        .len()
+        .div_ceil(config.max_points_per_mask.max(1));
+    let pixels: Vec<u32> = instance.pixels.iter().step_by(step).copied().collect();
+    if pixels.iter().any(|&p| p as usize >= k.pixel_count()) {
+        out.skips.push(SkipReason::MaskOutsideImage);
+        return out;
+    }
+    let label = u16::try_from(index + 1).unwrap_or(u16::MAX);
+    points.clear();
+    points.extend(
+        pixels
+            .iter()
+            .filter_map(|&p| smoothed_point(&input.cloud, ctx.labels, label, p, w)),
+    );
+    if points.is_empty() {
+        out.without_depth = true;
+        out.skips.push(SkipReason::NoDepthUnderMask);
+        return out;
+    }
+    let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
+        .max(instance.bbox_px[3] - instance.bbox_px[1])
+        / 3)
+    .max(40);
+    let local = ctx.samples.within(instance.bbox_px, margin);
+    let ground = fit_plane(&local, &config.ground, ctx.seed ^ index as u64).or(ctx.global);
+    let world: Vec<Point3<f64>> = points.iter().map(|p| pose * p).collect();
+    let kept: Vec<Point3<f64>> = match &ground {
+        Some(plane) => {
+            let raised = world
+                .iter()
+                .filter(|p| plane.height_m(p) > config.raised_m)
+                .count();
+            if (raised as f64) < config.min_raised_fraction * world.len() as f64 {
+                out.skips.push(SkipReason::GroundLike);
+                return out;
+            }
+            world
+                .into_iter()
+                .filter(|p| {
+                    let z = plane.height_m(p);
+                    z > config.ground_band_m && z < config.max_height_m
+                })
+                .collect()
+        }
+        None => world,
+    };
+    if kept.len() < config.cone.min_points {
+        out.skips.push(SkipReason::TooFewPoints);
+        return out;
+    }
+
+    // 3. Fusion.
+    let model = slot.get_or_insert_with(TrackModel::default);
+    if track.new_track {
+        model.reset();
+    }
+    // A log this frame sees through is gone (lifted, or a misfit): start again, even
+    // when the new points happen to lie on the old model's surface (the log that
+    // rested on a lifted one touches its old bottom).
+    if let Some(fit) = &model.fit {
+        let [s0, s1] = fit.s_range_m;
+        let old = LogModel {
+            small_end: fit.axis_point(s0),
+            large_end: fit.axis_point(s1),
+            small_radius_m: fit.radius_at_m(s0),
+            large_radius_m: fit.radius_at_m(s1),
+            ends_seen: [false, false],
+        };
+        if vanished(&old, input) {
+            model.reset();
+        }
+    }
+    if let Some(fit) = &model.fit {
+        let mut residuals: Vec<f64> = kept
+            .iter()
+            .step_by(kept.len().div_ceil(400).max(1))
+            .map(|p| fit.residual_m(p).abs())
+            .collect();
+        let mid = residuals.len() / 2;
+        let (_, median, _) = residuals.select_nth_unstable_by(mid, f64::total_cmp);
+        if *median > config.track_switch_m {
+            model.reset();
+        }
+    }
+    model.add(&kept, frame_index, &config);
+    if let Some(fit) = &model.fit {
+        let [s0, s1] = fit.s_range_m;
+        let mid = 0.5 * (s0 + s1);
+        let along: Vec<f64> = kept.iter().map(|p| fit.s_of(p)).collect();
+        let silhouette =
+            |window| silhouette_radius_m(&kept, &along, fit, &ctx.camera_in_world, window);
+        if let Some(r) = silhouette((mid - 1.0, mid + 1.0)) {
+            if model.silhouette_radii_m.len() == SILHOUETTES {
+                model.silhouette_radii_m.pop_front();
+            }
+            model.silhouette_radii_m.push_back(r);
+        }
+        // The taper from the two halves (each 1.25 m, their centres 1.75 m apart).
+        let lower = silhouette((mid - 1.5, mid - 0.25));
+        let upper = silhouette((mid + 0.25, mid + 1.5));
+        if let (Some(a), Some(b)) = (lower, upper)
+            && s1 - s0 > 3.0
+        {
+            if model.silhouette_tapers.len() == SILHOUETTES {
+                model.silhouette_tapers.pop_front();
+            }
+            model
+                .silhouette_tapers
+                .push_back((b - a) / 1.75 * canonical_sign(&fit.axis));
+        }
+    }
+    if !candidate {
+        return out;
+    }
+
+    // 4. Whole-log model.
+    let fit_points = model.fit_points(1000);
+    let centroid = fit_points
+        .iter()
+        .fold(Vector3::zeros(), |acc, p| acc + p.point.coords)
+        / fit_points.len().max(1) as f64;
+    let towards = centroid - ctx.camera_in_world.coords;
+    let start_axis = model.fit.map_or(Vector3::x(), |f| f.axis.into_inner());
+    let (priors, taper_p_wrong) = model.shape_priors(&start_axis, config.nominal_taper);
+    let fit = match fit_cone_with(
+        &fit_points,
+        model.fit.as_ref(),
+        &towards,
+        ground.as_ref(),
+        priors,
+        &config.cone,
+    ) {
+        Ok(fit) => fit,
+        Err(err) => {
+            model.fit = None;
+            out.skips.push(match err {
+                ConeFitError::TooFewPoints { .. } => SkipReason::TooFewPoints,
+                ConeFitError::Degenerate | ConeFitError::Diverged => SkipReason::DegenerateShape,
+            });
+            return out;
+        }
+    };
+    // The extent along the axis from every voxel observed at least twice (the fit saw
+    // a subsample; single hits are mostly noise).
+    let mut fit = fit;
+    if let Some(range) = model.extent_along(&fit) {
+        fit.s_range_m = range;
+    }
+    model.fit = Some(fit);
+    // A standing or steep "log", or a strongly conical one, is a misfit (logs lie on the
+    // ground or on logs, and taper by a centimetre per metre or less).
+    let up = ground.map_or(WORLD_UP, |g| g.normal);
+    if fit.axis.dot(&up).abs() > config.max_axis_tilt_rad.sin()
+        || fit.taper.abs() > config.max_taper
+    {
+        out.skips.push(SkipReason::DegenerateShape);
+        return out;
+    }
+    let seasoned = model.frames >= config.min_frames_fused;
+    observe_ends(model, &fit, &kept, input, pose);
+    let Some(whole) = whole_log(&fit, &model.seen_ends, &config) else {
+        out.skips.push(SkipReason::DegenerateShape);
+        return out;
+    };
+
+    // 5. Grip point and its uncertainty.
+    let Some(grip) = grip_of(&whole, &fit, taper_p_wrong, &config) else {
+        out.skips.push(SkipReason::DegenerateShape);
+        return out;
+    };
+    let camera_from_world = pose.inverse();
+    let grip_in_camera = camera_from_world * grip.point;
+    let mut axis_in_camera = camera_from_world.rotation * fit.axis.into_inner();
+    if axis_in_camera.x < 0.0 || (axis_in_camera.x == 0.0 && axis_in_camera.z < 0.0) {
+        axis_in_camera = -axis_in_camera;
+    }
+    let axis_in_camera = Unit::new_normalize(axis_in_camera);
+    let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
+    out.estimate = Some(GripEstimate {
+        instance: index,
+        track_id: Some(track.track_id),
+        candidate,
+        score: instance.score,
+        grip_point_in_camera: grip_in_camera,
+        grip_point_in_world: grip.point,
+        axis_point_in_world: Some(grip.axis_point),
+        axis_in_camera,
+        axis_in_world: pose.rotation * axis_in_camera,
+        range_m: grip_in_camera.coords.norm(),
+        point_count: fit_points.len(),
+        centroid_in_camera: camera_from_world * Point3::from(centroid),
+        centroid_in_world: Point3::from(centroid),
+        extent_m: [
+            (whole.large_end - whole.small_end).norm(),
+            2.0 * mean_radius,
+            2.0 * mean_radius,
+        ],
+        log_model: Some(whole),
+        sigma_m: Some(grip.sigma_m),
+        grasp_probability: Some(grip.probability),
+    });
+    out.seasoned = seasoned;
+    out
 }
 
 /// Whether this frame sees through where `model` should be: at most of the samples along the
@@ -1543,6 +1690,38 @@ mod tests {
         let (f, instances, tracks) = view(&[], 11);
         let out = estimate_frame(&mut estimator, &f, &instances, &tracks);
         assert!(out.bundles.is_empty() && out.proposal().is_none());
+    }
+
+    #[test]
+    fn the_estimates_do_not_depend_on_the_threads() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let logs = [
+            synthetic::log_on_ground(1, (4.3, 0.0), half_pi, 4.0, 0.26, 0.3),
+            synthetic::log_on_ground(2, (4.6, 0.0), half_pi, 4.0, 0.26, 0.3),
+            synthetic::log_on_ground(3, (5.5, 1.0), 1.3, 4.0, 0.2, 0.24),
+            synthetic::log_on_ground(4, (3.6, -1.5), 1.8, 4.0, 0.18, 0.22),
+        ];
+        let run = |threads: usize| {
+            let mut estimator = FusedEstimator::new(FusedConfig {
+                threads,
+                ..FusedConfig::default()
+            });
+            (0..8_u32)
+                .map(|frame| {
+                    let (f, instances, tracks) = view(&logs, frame);
+                    estimate_frame(&mut estimator, &f, &instances, &tracks)
+                })
+                .collect::<Vec<_>>()
+        };
+        let one = run(1);
+        assert!(
+            one.last().is_some_and(|o| o.estimates.len() >= 3),
+            "too few estimates to compare: {:?}",
+            one.last().map(|o| &o.skips)
+        );
+        for threads in [2, 3, 8] {
+            assert_eq!(run(threads), one, "{threads} threads");
+        }
     }
 
     #[test]
