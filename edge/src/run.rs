@@ -57,6 +57,12 @@ pub struct RunArgs {
     #[arg(long, default_value = "on", value_name = "ON_OFF", value_parser = ["on", "off"])]
     pub bundles: String,
 
+    /// Threads the fused method spreads a frame's logs over (0: the machine's cores). The
+    /// estimates are the same on any number; one leaves the other cores to the rest of the
+    /// machine at the cost of the grip stage's latency.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub grip_threads: usize,
+
     /// Lowest detection score a candidate needs to be proposed. 0.4 is the low end of the
     /// threshold the paper found would have removed its road misdetections; 0 proposes from
     /// every detection, as the paper's method did.
@@ -264,7 +270,12 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         other => anyhow::bail!("unknown method `{other}`: expected `paper` or `fused`"),
     };
     let selection = methods::selection(args.min_score)?;
-    let estimator = methods::build_method_with(&args.method, selection, args.bundles == "on")?;
+    let estimator = methods::build_method_with(
+        &args.method,
+        selection,
+        args.bundles == "on",
+        args.grip_threads,
+    )?;
     for (flag, hz) in [
         ("--camera-hz", args.camera_hz),
         ("--cloud-hz", args.cloud_hz),

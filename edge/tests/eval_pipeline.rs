@@ -28,6 +28,7 @@ fn args(source: &str, frames: u64) -> EvalArgs {
         estimates: None,
         quiet: true,
         bundles: "on".to_owned(),
+        grip_threads: 0,
         hook: None,
     }
 }

@@ -59,6 +59,10 @@ pub struct EvalArgs {
     /// Bundle grips of the fused method (several adjacent logs at once): `on` or `off`.
     #[arg(long, default_value = "on", value_name = "ON_OFF", value_parser = ["on", "off"])]
     pub bundles: String,
+    /// Threads the fused method spreads a frame's logs over (0: the machine's cores). The
+    /// estimates are the same on any number; only the grip stage's time changes.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub grip_threads: usize,
     /// Let the simulator's crane hook grip what the method proposes (as an operator approving
     /// every proposal the edge judges graspable), one grip per SECONDS of capture time
     /// (default 8), and count the logs lifted. One method at a time: each grip changes the world.
@@ -86,7 +90,7 @@ pub fn evaluate_args(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let selection = selection(args.min_score)?;
     let methods = parse_methods(&args.method)?
         .into_iter()
-        .map(|name| build_method_with(name, selection, args.bundles == "on"))
+        .map(|name| build_method_with(name, selection, args.bundles == "on", args.grip_threads))
         .collect::<Result<Vec<_>, _>>()?;
     let mut segmenter = build_segmenter(&args.segmenter, args.seed.unwrap_or(0))?;
     let options = SourceOptions {

@@ -78,14 +78,16 @@ pub fn build_method(
     name: &str,
     selection: SelectionConfig,
 ) -> Result<Box<dyn GripEstimator + Send>, EvalError> {
-    build_method_with(name, selection, true)
+    build_method_with(name, selection, true, 0)
 }
 
-/// [`build_method`], choosing whether the fused method proposes bundle grips.
+/// [`build_method`], choosing whether the fused method proposes bundle grips, and the threads
+/// its per-log work runs on (0: the machine's cores; the estimates do not depend on it).
 pub fn build_method_with(
     name: &str,
     selection: SelectionConfig,
     bundles: bool,
+    grip_threads: usize,
 ) -> Result<Box<dyn GripEstimator + Send>, EvalError> {
     match name {
         "paper" => Ok(Box::new(PaperEstimator::new(PaperConfig {
@@ -97,6 +99,7 @@ pub fn build_method_with(
             Ok(Box::new(FusedEstimator::new(FusedConfig {
                 selection,
                 bundles: defaults.bundles.filter(|_| bundles),
+                threads: grip_threads,
                 ..defaults
             })))
         }

@@ -26,6 +26,10 @@
 //!
 //! 7. **Bundle grips** ([`super::bundle`]): around the proposal and its side-by-side neighbours,
 //!    this frame's or remembered (`recent`), when the grapple holds them all.
+//!
+//! Steps 2 to 5 run per log on [`FusedConfig::threads`] threads: each log works on its own
+//! track's model, and the results are put together in the segmenter's order, so the estimates
+//! are the same on any number of threads.
 
 use std::collections::{BTreeMap, HashMap};
 use std::hash::{BuildHasherDefault, Hasher};
