@@ -899,8 +899,12 @@ impl FusedEstimator {
 
     /// The threads the per-instance work runs on.
     fn threads(&self) -> usize {
+        // Asked once: on Linux the answer reads the cgroup's CPU quota from files.
+        static CORES: OnceLock<usize> = OnceLock::new();
         match self.config.threads {
-            0 => std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+            0 => *CORES.get_or_init(|| {
+                std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+            }),
             n => n,
         }
     }
