@@ -29,26 +29,30 @@ struct SummaryMs {
     p95: f64,
 }
 
-fn summarise(mut samples: Vec<Duration>) -> SummaryMs {
-    samples.sort_unstable();
-    let ms = |d: Duration| d.as_secs_f64() * 1e3;
-    let at = |q: f64| ms(samples[((samples.len() - 1) as f64 * q).round() as usize]);
+fn summarise(samples: &[Duration]) -> SummaryMs {
+    summarise_ms(samples.iter().map(|d| d.as_secs_f64() * 1e3).collect())
+}
+
+/// Also for differences of two times, which may be negative.
+fn summarise_ms(mut ms: Vec<f64>) -> SummaryMs {
+    ms.sort_by(f64::total_cmp);
+    let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
     SummaryMs {
-        min: ms(samples[0]),
+        min: ms[0],
         median: at(0.5),
         p95: at(0.95),
     }
 }
 
-fn report(name: &str, runs: usize, s: &SummaryMs, target_ms: f64) {
-    let verdict = if s.median <= target_ms {
-        "ok"
-    } else {
-        "OVER TARGET"
+/// One line of figures; `target_ms`: the goal for the median, if there is one.
+fn report(name: &str, runs: usize, s: &SummaryMs, target_ms: Option<f64>) {
+    let verdict = match target_ms {
+        Some(t) if s.median <= t => format!("(target median <= {t:.2} ms: ok)"),
+        Some(t) => format!("(target median <= {t:.2} ms: OVER TARGET)"),
+        None => "(no target)".to_owned(),
     };
     println!(
-        "{name:<28} runs {runs:>5}  min {:>7.3} ms  median {:>7.3} ms  p95 {:>7.3} ms  \
-         (target median <= {target_ms} ms: {verdict})",
+        "{name:<28} runs {runs:>5}  min {:>7.3} ms  median {:>7.3} ms  p95 {:>7.3} ms  {verdict}",
         s.min, s.median, s.p95
     );
 }
@@ -101,8 +105,8 @@ fn main() {
             start.elapsed()
         })
         .collect();
-    let paper_summary = summarise(samples);
-    report("grip estimation (paper)", runs, &paper_summary, 3.0);
+    let paper_summary = summarise(&samples);
+    report("grip estimation (paper)", runs, &paper_summary, Some(3.0));
 
     bench_fused(&rendered, &tracks);
 
@@ -148,8 +152,8 @@ fn main() {
     report(
         "tracking (SORT, 16 boxes)",
         frames as usize,
-        &summarise(samples),
-        0.5,
+        &summarise(&samples),
+        Some(0.5),
     );
 }
 
@@ -224,36 +228,33 @@ fn bench_fused(rendered: &synthetic::Rendered, tracks: &[Option<TrackedInstance>
         spread_samples.push(spread_time);
         single_samples.push(single_time);
     }
-    let paper_summary = summarise(paper_samples);
-    report("paired: paper", runs, &paper_summary, 3.0);
+    let paper_summary = summarise(&paper_samples);
+    report("paired: paper", runs, &paper_summary, Some(3.0));
     report(
         &format!("paired: fused, {cores} threads"),
         runs,
-        &summarise(spread_samples),
-        paper_summary.median + 5.0,
+        &summarise(&spread_samples),
+        Some(paper_summary.median + 5.0),
     );
-    let paired = |name: &str, mut extra_ms: Vec<f64>, target: Option<f64>| {
-        extra_ms.sort_by(f64::total_cmp);
-        let median = extra_ms[runs / 2];
-        let verdict = match target {
-            Some(t) if median <= t => format!("(target median <= {t} ms: ok)"),
-            Some(t) => format!("(target median <= {t} ms: OVER TARGET)"),
-            None => "(CPU time: no target)".to_owned(),
-        };
-        println!(
-            "{name:<28} runs {runs:>5}  min {:>7.3} ms  median {:>7.3} ms  p95 {:>7.3} ms  \
-             {verdict}",
-            extra_ms[0],
-            median,
-            extra_ms[(runs as f64 * 0.95) as usize - 1],
-        );
-    };
-    paired("fused minus paper, paired", spread_extra_ms, Some(5.0));
-    println!(
-        "paired: fused, 1 thread      runs {runs:>5}  median {:>7.3} ms",
-        summarise(single_samples).median
+    report(
+        "fused minus paper, paired",
+        runs,
+        &summarise_ms(spread_extra_ms),
+        Some(5.0),
     );
-    paired("1 thread minus paper, paired", single_extra_ms, None);
+    // One thread: the CPU time the method adds.
+    report(
+        "paired: fused, 1 thread",
+        runs,
+        &summarise(&single_samples),
+        None,
+    );
+    report(
+        "1 thread minus paper, paired",
+        runs,
+        &summarise_ms(single_extra_ms),
+        None,
+    );
 }
 
 /// Every instance a candidate: tracked in the previous and this frame.

@@ -41,7 +41,9 @@ use nalgebra::{Isometry3, Matrix3, Point3, Unit, Vector3, Vector6};
 use super::bundle::{self, BundleConfig};
 use super::cone_fit::{ConeFit, ConeFitConfig, ConeFitError, FitPoint, ShapePriors, fit_cone_with};
 use super::ground::{GroundConfig, GroundPlane, SplitMix, fit_plane};
-use super::{GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipReason};
+use super::{
+    GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipCounts, SkipReason,
+};
 use crate::cloud::DepthCloud;
 use crate::track::TrackId;
 
@@ -703,9 +705,7 @@ impl GripEstimator for FusedEstimator {
         // Estimates of logs with too little evidence yet (never proposed).
         let mut unseasoned: Vec<usize> = Vec::new();
         for outcome in outcomes {
-            for reason in outcome.skips {
-                out.skips.add(reason);
-            }
+            out.skips.merge(&outcome.skips);
             tried += usize::from(outcome.tried);
             without_depth += usize::from(outcome.without_depth);
             if let Some(estimate) = outcome.estimate {
@@ -822,7 +822,7 @@ struct FrameContext<'a, 'i> {
 /// What one instance gave: skips, and an estimate when it got that far.
 #[derive(Default)]
 struct InstanceOutcome {
-    skips: Vec<SkipReason>,
+    skips: SkipCounts,
     /// Tracked, so tried.
     tried: bool,
     /// Tried, and no point under its mask had depth.
@@ -929,16 +929,16 @@ fn estimate_instance(
     let frame_index = frame.index;
     let instance = &input.instances[index];
     let Some(track) = input.track_of(index) else {
-        out.skips.push(SkipReason::NotTracked);
+        out.skips.add(SkipReason::NotTracked);
         return out;
     };
     let candidate = track.is_candidate();
     if !candidate {
-        out.skips.push(SkipReason::NotTrackedInPreviousFrame);
+        out.skips.add(SkipReason::NotTrackedInPreviousFrame);
     }
     out.tried = true;
     if instance.pixels.is_empty() {
-        out.skips.push(SkipReason::EmptyMask);
+        out.skips.add(SkipReason::EmptyMask);
         return out;
     }
     // 2. Points under the mask (evenly thinned), world frame, on / off the ground.
@@ -948,7 +948,7 @@ fn estimate_instance(
         .div_ceil(config.max_points_per_mask.max(1));
     let pixels: Vec<u32> = instance.pixels.iter().step_by(step).copied().collect();
     if pixels.iter().any(|&p| p as usize >= k.pixel_count()) {
-        out.skips.push(SkipReason::MaskOutsideImage);
+        out.skips.add(SkipReason::MaskOutsideImage);
         return out;
     }
     let label = u16::try_from(index + 1).unwrap_or(u16::MAX);
@@ -960,7 +960,7 @@ fn estimate_instance(
     );
     if points.is_empty() {
         out.without_depth = true;
-        out.skips.push(SkipReason::NoDepthUnderMask);
+        out.skips.add(SkipReason::NoDepthUnderMask);
         return out;
     }
     let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
@@ -977,7 +977,7 @@ fn estimate_instance(
                 .filter(|p| plane.height_m(p) > config.raised_m)
                 .count();
             if (raised as f64) < config.min_raised_fraction * world.len() as f64 {
-                out.skips.push(SkipReason::GroundLike);
+                out.skips.add(SkipReason::GroundLike);
                 return out;
             }
             world
@@ -991,7 +991,7 @@ fn estimate_instance(
         None => world,
     };
     if kept.len() < config.cone.min_points {
-        out.skips.push(SkipReason::TooFewPoints);
+        out.skips.add(SkipReason::TooFewPoints);
         return out;
     }
 
@@ -1079,7 +1079,7 @@ fn estimate_instance(
         Ok(fit) => fit,
         Err(err) => {
             model.fit = None;
-            out.skips.push(match err {
+            out.skips.add(match err {
                 ConeFitError::TooFewPoints { .. } => SkipReason::TooFewPoints,
                 ConeFitError::Degenerate | ConeFitError::Diverged => SkipReason::DegenerateShape,
             });
@@ -1099,19 +1099,19 @@ fn estimate_instance(
     if fit.axis.dot(&up).abs() > config.max_axis_tilt_rad.sin()
         || fit.taper.abs() > config.max_taper
     {
-        out.skips.push(SkipReason::DegenerateShape);
+        out.skips.add(SkipReason::DegenerateShape);
         return out;
     }
     let seasoned = model.frames >= config.min_frames_fused;
     observe_ends(model, &fit, &kept, input, pose);
     let Some(whole) = whole_log(&fit, &model.seen_ends, &config) else {
-        out.skips.push(SkipReason::DegenerateShape);
+        out.skips.add(SkipReason::DegenerateShape);
         return out;
     };
 
     // 5. Grip point and its uncertainty.
     let Some(grip) = grip_of(&whole, &fit, taper_p_wrong, &config) else {
-        out.skips.push(SkipReason::DegenerateShape);
+        out.skips.add(SkipReason::DegenerateShape);
         return out;
     };
     let camera_from_world = pose.inverse();
