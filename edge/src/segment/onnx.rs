@@ -655,6 +655,15 @@ impl OnnxSegmenter {
                 .with_intra_threads(threads)
                 .map_err(|e| fail(e.to_string()))?;
         }
+        if let Backend::OnnxRuntime { .. } = backend {
+            // ONNX Runtime's pool threads spin after each run, waiting for more work, and so
+            // take the cores the grip stage runs on next (measured: 13.4 ms for the fused
+            // method's grip stage on 2 cores beside spinning threads, 10.1 ms without).
+            builder = builder
+                .with_intra_op_spinning(false)
+                .and_then(|b| b.with_inter_op_spinning(false))
+                .map_err(|e| fail(e.to_string()))?;
+        }
         let session = builder
             .commit_from_memory(&bytes)
             .map_err(|e| fail(format!("not a loadable ONNX model: {e}")))?;
