@@ -14,11 +14,13 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
+use loggrip_edge::grip::cone_fit::{ConeFitConfig, FitPoint, fit_cone};
 use loggrip_edge::grip::fused::{FusedConfig, FusedEstimator};
 use loggrip_edge::grip::paper::PaperEstimator;
 use loggrip_edge::grip::{self, synthetic};
 use loggrip_edge::track::kalman::BoxPx;
 use loggrip_edge::track::{SortTracker, TrackId, TrackedInstance};
+use nalgebra::{Point3, Vector3};
 use rand::{RngExt as _, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -109,6 +111,7 @@ fn main() {
     report("grip estimation (paper)", runs, &paper_summary, Some(3.0));
 
     bench_fused(&rendered, &tracks);
+    bench_cone_fit();
 
     // Tracking: the 16 boxes drifting and jittering over a long sequence, one update per frame.
     let base: Vec<BoxPx> = rendered
@@ -274,4 +277,47 @@ fn candidate_tracks(count: usize) -> Vec<Option<TrackedInstance>> {
             })
         })
         .collect()
+}
+
+/// The fused method's cone fit alone, from its PCA start, on 1000 points of the camera's side of
+/// a 4 m log (about 140 degrees of its surface) with 3 cm of noise along the surface normal: the
+/// size and spread of a fused voxel map under the trained model's masks.
+fn bench_cone_fit() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let axis = Vector3::new(1.0, 0.1, 0.0).normalize();
+    let toward = Vector3::new(0.0, -0.6, 0.8);
+    let toward = (toward - axis * toward.dot(&axis)).normalize();
+    let other = axis.cross(&toward);
+    let start = Point3::new(0.0, 5.0, 0.12);
+    let points: Vec<FitPoint> = (0..1000)
+        .map(|_| {
+            let s: f64 = rng.random_range(0.0..4.0);
+            let theta: f64 = rng.random_range(-1.2..1.2);
+            let noise: f64 = rng.random_range(-0.05..0.05);
+            let normal = toward * theta.cos() + other * theta.sin();
+            let radius = 0.12 + 0.01 * s + noise;
+            FitPoint {
+                point: start + axis * s + normal * radius,
+                weight: f64::from(rng.random_range(1..=20_u32)),
+            }
+        })
+        .collect();
+    let towards_points = Vector3::new(0.0, 5.0, -1.0);
+    let config = ConeFitConfig::default();
+    let fit = fit_cone(&points, &towards_points, None, &config);
+    println!(
+        "cone fit: radius {:.3} m at the middle, axis error {:.4} rad",
+        fit.as_ref().map_or(f64::NAN, |f| f.radius_m),
+        fit.as_ref()
+            .map_or(f64::NAN, |f| f.axis.dot(&axis).abs().min(1.0).acos())
+    );
+    let runs = 300;
+    let samples: Vec<Duration> = (0..runs)
+        .map(|_| {
+            let start = Instant::now();
+            let _ = black_box(fit_cone(black_box(&points), &towards_points, None, &config));
+            start.elapsed()
+        })
+        .collect();
+    report("cone fit (1000 points)", runs, &summarise(&samples), None);
 }

@@ -314,11 +314,13 @@ fn iterate(
             along.push((s, rho, r));
         }
         sigma = (1.4826 * median(&mut scratch)).clamp(0.003, 0.2);
-        let mut h = Matrix6::zeros();
-        let mut g = Vector6::zeros();
-        // Information for the covariance: one unit per point (a fused voxel's observations are
-        // not independent: the stereo noise is correlated within a frame).
-        let mut h_cov = Matrix6::zeros();
+        // The upper triangles of the normal matrix and of the information for the covariance
+        // (one unit per point: a fused voxel's observations are not independent, the stereo
+        // noise is correlated within a frame), row by row, in plain arrays the compiler keeps
+        // in registers.
+        let mut h_upper = [0.0; 21];
+        let mut h_cov_upper = [0.0; 21];
+        let mut g_sum = [0.0; 6];
         let s_mid = {
             scratch.clear();
             scratch.extend(along.iter().map(|&(s, _, _)| s));
@@ -337,30 +339,42 @@ fn iterate(
                 s_lo = s_lo.min(s);
                 s_hi = s_hi.max(s);
             }
-            let j = Vector6::new(
+            let j = [
                 -n.dot(&e1),
                 -n.dot(&e2),
                 -s * n.dot(&e1) - state.k * w.dot(&e1),
                 -s * n.dot(&e2) - state.k * w.dot(&e2),
                 -1.0,
                 -s,
-            );
-            // Both matrices are symmetric: the upper triangle here, mirrored below.
+            ];
+            let mut at = 0;
             for a in 0..6 {
                 for b in a..6 {
                     let jj = j[a] * j[b];
-                    h[(a, b)] += jj * weight;
-                    h_cov[(a, b)] += jj * cauchy;
+                    h_upper[at] += jj * weight;
+                    h_cov_upper[at] += jj * cauchy;
+                    at += 1;
                 }
             }
-            g += j * (r * weight);
-        }
-        for a in 0..6 {
-            for b in 0..a {
-                h[(a, b)] = h[(b, a)];
-                h_cov[(a, b)] = h_cov[(b, a)];
+            let rw = r * weight;
+            for (sum, ja) in g_sum.iter_mut().zip(j) {
+                *sum += ja * rw;
             }
         }
+        // Both matrices are symmetric: mirrored from their upper triangles.
+        let mut h = Matrix6::zeros();
+        let mut h_cov = Matrix6::zeros();
+        let mut at = 0;
+        for a in 0..6 {
+            for b in a..6 {
+                h[(a, b)] = h_upper[at];
+                h[(b, a)] = h_upper[at];
+                h_cov[(a, b)] = h_cov_upper[at];
+                h_cov[(b, a)] = h_cov_upper[at];
+                at += 1;
+            }
+        }
+        let mut g = Vector6::from(g_sum);
         // The data's weight is in units of 1/sigma^2 once divided by the residual variance; the
         // priors are added in the same units.
         let data_scale = 1.0 / (sigma * sigma);

@@ -661,7 +661,8 @@ impl OnnxSegmenter {
             // method's grip stage on 2 cores beside spinning threads, 10.1 ms without).
             builder = builder
                 .with_intra_op_spinning(false)
-                .and_then(|b| b.with_inter_op_spinning(false))
+                .map_err(|e| fail(e.to_string()))?
+                .with_inter_op_spinning(false)
                 .map_err(|e| fail(e.to_string()))?;
         }
         let session = builder
