@@ -486,26 +486,16 @@ impl TrackModel {
         let inv = 1.0 / config.voxel_m;
         let cap = config.voxel_count_cap.max(1);
         let frame32 = frame as u32;
-        // Neighbouring pixels of a mask mostly fall in one voxel: a run of points with one key
-        // looks the voxel up once.
-        let mut rest = points;
-        while let Some(first) = rest.first() {
-            let key = voxel_key(first, inv);
-            let run = rest
-                .iter()
-                .position(|p| voxel_key(p, inv) != key)
-                .unwrap_or(rest.len());
+        for p in points {
+            let key = voxel_key(p, inv);
             let voxel = self.voxels.entry(key).or_default();
-            for p in &rest[..run] {
-                if voxel.count >= cap {
-                    voxel.sum *= f64::from(cap - 1) / f64::from(voxel.count);
-                    voxel.count = cap - 1;
-                }
-                voxel.sum += p.coords;
-                voxel.count += 1;
-                voxel.last_frame = frame32;
+            if voxel.count >= cap {
+                voxel.sum *= f64::from(cap - 1) / f64::from(voxel.count);
+                voxel.count = cap - 1;
             }
-            rest = &rest[run..];
+            voxel.sum += p.coords;
+            voxel.count += 1;
+            voxel.last_frame = frame32;
         }
         self.last_frame = frame;
         self.frames += 1;
