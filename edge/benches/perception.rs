@@ -9,7 +9,9 @@
 //! (`fused minus paper, paired`), the fused method on its default threads (the machine's
 //! cores; the line `1 thread minus paper` gives the CPU time it adds). The scene is
 //! `grip::synthetic::sixteen_logs()`: exact depth from a ray-cast, every log a grip candidate, so
-//! every mask is processed. Plain `std::time::Instant` timing (no criterion: not a dependency).
+//! every mask is processed. Last, the fused method's cone fit alone on 1000 noisy points (no
+//! target: it tells a change to the fit from the rest). Plain `std::time::Instant` timing (no
+//! criterion: not a dependency).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
