@@ -227,10 +227,15 @@ struct TrackModel {
     silhouette_radii_m: std::collections::VecDeque<f64>,
     /// Tapers measured from the silhouette (the two halves' radii), likewise.
     silhouette_tapers: std::collections::VecDeque<f64>,
+    /// World grip points of the last [`GRIP_HISTORY`] estimates since the map (re)started: their
+    /// scatter is uncertainty the fit's covariance does not see (see [`scatter_m`]).
+    recent_grips_in_world: std::collections::VecDeque<Point3<f64>>,
 }
 
 /// Silhouette radius measurements a track keeps.
 const SILHOUETTES: usize = 40;
+/// Grip estimates a track keeps for their scatter.
+const GRIP_HISTORY: usize = 10;
 
 impl TrackModel {
     /// The priors for the next fit, and the probability that the taper's sign is wrong.
@@ -480,6 +485,7 @@ impl TrackModel {
         self.frames = 0;
         self.silhouette_radii_m.clear();
         self.silhouette_tapers.clear();
+        self.recent_grips_in_world.clear();
     }
 
     fn add(&mut self, points: &[Point3<f64>], frame: u64, config: &FusedConfig) {
@@ -1110,10 +1116,20 @@ fn estimate_instance(
     };
 
     // 5. Grip point and its uncertainty.
-    let Some(grip) = grip_of(&whole, &fit, taper_p_wrong, &config) else {
+    let Some(grip) = grip_of(
+        &whole,
+        &fit,
+        taper_p_wrong,
+        model.recent_grips_in_world.make_contiguous(),
+        &config,
+    ) else {
         out.skips.add(SkipReason::DegenerateShape);
         return out;
     };
+    if model.recent_grips_in_world.len() == GRIP_HISTORY {
+        model.recent_grips_in_world.pop_front();
+    }
+    model.recent_grips_in_world.push_back(grip.point);
     let camera_from_world = pose.inverse();
     let grip_in_camera = camera_from_world * grip.point;
     let mut axis_in_camera = camera_from_world.rotation * fit.axis.into_inner();
@@ -1316,6 +1332,7 @@ fn grip_of(
     whole: &LogModel,
     fit: &ConeFit,
     taper_p_wrong: f64,
+    earlier_grips_in_world: &[Point3<f64>],
     config: &FusedConfig,
 ) -> Option<Grip> {
     let along = whole.large_end - whole.small_end;
@@ -1371,10 +1388,14 @@ fn grip_of(
     // lies: a wrong taper sign moves it by twice its offset from the middle.
     let offset = (from_small - 0.5 * length).abs();
     let flip_var = taper_p_wrong * (1.0 - taper_p_wrong) * (2.0 * offset).powi(2);
+    let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
+    // At least as uncertain as the recent grips wander.
     let sigma_m = [
-        (var(&radial) + floor_r * floor_r).sqrt(),
-        (var(&axial) + end_sigma * end_sigma + flip_var).sqrt(),
-        (var(&vertical) + floor_v * floor_v).sqrt(),
+        (var(&radial) + floor_r * floor_r).sqrt().max(scatter[0]),
+        (var(&axial) + end_sigma * end_sigma + flip_var)
+            .sqrt()
+            .max(scatter[1]),
+        (var(&vertical) + floor_v * floor_v).sqrt().max(scatter[2]),
     ];
     // Axis direction uncertainty: the tilt parameters (a1, a2) projected on radial / vertical.
     let [e1, e2] = fit.basis;
@@ -1395,6 +1416,28 @@ fn grip_of(
         axis_point,
         sigma_m,
         probability,
+    })
+}
+
+/// The standard deviation along each of `axes` of a track's recent grip points and this frame's
+/// `point` (0 with fewer than 3 in all). A log at rest gives the same grip frame after frame
+/// when its evidence is consistent; when the masks wander (another log's pixels one frame, the
+/// road's the next) or the fit stops short of converging, the grip wanders too, and by about as
+/// much as it is wrong: an error the fit's covariance, computed from one frame's model, cannot
+/// see.
+fn scatter_m(earlier: &[Point3<f64>], point: &Point3<f64>, axes: [&Vector3<f64>; 3]) -> [f64; 3] {
+    let n = earlier.len() + 1;
+    if n < 3 {
+        return [0.0; 3];
+    }
+    let mean = earlier.iter().fold(point.coords, |acc, p| acc + p.coords) / n as f64;
+    axes.map(|axis| {
+        let squares: f64 = earlier
+            .iter()
+            .chain(std::iter::once(point))
+            .map(|p| (p.coords - mean).dot(axis).powi(2))
+            .sum();
+        (squares / (n - 1) as f64).sqrt()
     })
 }
 
@@ -1775,6 +1818,27 @@ mod tests {
                 "window of {n}"
             );
         }
+    }
+
+    #[test]
+    fn a_wandering_grip_counts_as_uncertain_and_a_steady_one_does_not() {
+        let axes = [Vector3::x(), Vector3::y(), Vector3::z()];
+        let axes = [&axes[0], &axes[1], &axes[2]];
+        let here = Point3::new(1.0, 2.0, 0.3);
+        // Too few estimates to measure a scatter.
+        assert_eq!(scatter_m(&[here], &here, axes), [0.0; 3]);
+        assert_eq!(scatter_m(&[here; 9], &here, axes), [0.0; 3]);
+        // Radially 0.2 m back and forth, steady along the axis and vertically.
+        let earlier: Vec<Point3<f64>> = (0..9)
+            .map(|i| here + Vector3::x() * if i % 2 == 0 { 0.2 } else { -0.2 })
+            .collect();
+        let [radial, axial, vertical] = scatter_m(&earlier, &(here - Vector3::x() * 0.2), axes);
+        // Ten points, five at each side of the mean: a sample deviation of 0.2 * sqrt(10 / 9).
+        assert!(
+            (radial - 0.2 * (10.0_f64 / 9.0).sqrt()).abs() < 1e-12,
+            "{radial}"
+        );
+        assert!(axial.abs() < 1e-12 && vertical.abs() < 1e-12);
     }
 
     #[test]
