@@ -18,8 +18,9 @@
 //!    the log, not an occluder) beyond it; an unseen end is placed at the nominal log length
 //!    (`nominal_length_m`, the assortment length the harvester bucks to) from the seen one.
 //! 5. **Grip point**: on the top surface above the model's centre of gravity (METHOD.md), with its
-//!    one-sigma uncertainty along radial / axial / vertical from the fit's covariance, and the
-//!    probability that the grapple closes around the log given that uncertainty.
+//!    one-sigma uncertainty along radial / axial / vertical from the fit's covariance (and at
+//!    least the scatter of the track's last grips), and the probability that the grapple closes
+//!    around the log given that uncertainty.
 //! 6. **Proposal**: the paper's rule (candidates within the working range, nearest first) among
 //!    estimates whose grasp probability is at least `min_grasp_probability` and whose sigmas are
 //!    within `max_sigma_m`.
@@ -1422,9 +1423,10 @@ fn grip_of(
 /// The standard deviation along each of `axes` of a track's recent grip points and this frame's
 /// `point` (0 with fewer than 3 in all). A log at rest gives the same grip frame after frame
 /// when its evidence is consistent; when the masks wander (another log's pixels one frame, the
-/// road's the next) or the fit stops short of converging, the grip wanders too, and by about as
-/// much as it is wrong: an error the fit's covariance, computed from one frame's model, cannot
-/// see.
+/// road's the next) or the fit stops short of converging, the grip wanders too. The fit's
+/// covariance, computed from one frame's model, cannot see that. A mask wrong in the same way
+/// in every frame does not wander, so this catches only part of the error
+/// (docs/evaluation.md).
 fn scatter_m(earlier: &[Point3<f64>], point: &Point3<f64>, axes: [&Vector3<f64>; 3]) -> [f64; 3] {
     let n = earlier.len() + 1;
     if n < 3 {
