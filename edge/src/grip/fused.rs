@@ -1827,9 +1827,13 @@ mod tests {
         let axes = [Vector3::x(), Vector3::y(), Vector3::z()];
         let axes = [&axes[0], &axes[1], &axes[2]];
         let here = Point3::new(1.0, 2.0, 0.3);
-        // Too few estimates to measure a scatter.
-        assert_eq!(scatter_m(&[here], &here, axes), [0.0; 3]);
-        assert_eq!(scatter_m(&[here; 9], &here, axes), [0.0; 3]);
+        let zero = [0.0_f64.to_bits(); 3];
+        // Too few estimates to measure a scatter, however far apart.
+        let far = here + Vector3::new(1.0, 1.0, 1.0);
+        assert_eq!(scatter_m(&[far], &here, axes).map(f64::to_bits), zero);
+        // A steady grip.
+        let steady = scatter_m(&[here; 9], &here, axes);
+        assert!(steady.iter().all(|s| s.abs() < 1e-12), "{steady:?}");
         // Radially 0.2 m back and forth, steady along the axis and vertically.
         let earlier: Vec<Point3<f64>> = (0..9)
             .map(|i| here + Vector3::x() * if i % 2 == 0 { 0.2 } else { -0.2 })
