@@ -282,8 +282,9 @@ fn candidate_tracks(count: usize) -> Vec<Option<TrackedInstance>> {
 }
 
 /// The fused method's cone fit alone, from its PCA start, on 1000 points of the camera's side of
-/// a 4 m log (about 140 degrees of its surface) with 3 cm of noise along the surface normal: the
-/// size and spread of a fused voxel map under the trained model's masks.
+/// a 4 m log (about 140 degrees of its surface) with noise along the surface normal uniform
+/// within 5 cm (2.9 cm RMS): the size and spread of a fused voxel map under the trained model's
+/// masks.
 fn bench_cone_fit() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let axis = Vector3::new(1.0, 0.1, 0.0).normalize();

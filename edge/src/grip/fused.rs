@@ -238,6 +238,14 @@ const SILHOUETTES: usize = 40;
 /// Grip estimates a track keeps for their scatter.
 const GRIP_HISTORY: usize = 10;
 
+/// Appends `value`, dropping the oldest when `values` already holds `cap`.
+fn push_bounded<T>(values: &mut std::collections::VecDeque<T>, value: T, cap: usize) {
+    if values.len() >= cap {
+        values.pop_front();
+    }
+    values.push_back(value);
+}
+
 impl TrackModel {
     /// The priors for the next fit, and the probability that the taper's sign is wrong.
     /// - Radius: from the silhouettes seen, a high quantile (an occluded silhouette is narrower,
@@ -576,7 +584,6 @@ pub struct FusedEstimator {
     /// The last modelled estimate of each track seen in the last frames, with the frame and
     /// whether it was seasoned (bundle partners and obstacles; ordered, so runs repeat).
     recent: BTreeMap<TrackId, (u64, GripEstimate, bool)>,
-    points: Vec<Point3<f64>>,
     /// Per pixel, 1 + the index of the instance whose mask covers it (0: none; overlaps: the last).
     labels: Vec<u16>,
 }
@@ -839,69 +846,73 @@ struct InstanceOutcome {
     seasoned: bool,
 }
 
+/// A track's instances of the frame (indices, in order) and its model, worked on by one thread.
+struct TrackJob {
+    track: Option<TrackId>,
+    indices: Vec<usize>,
+    model: Option<TrackModel>,
+}
+
 impl FusedEstimator {
     /// Runs [`estimate_instance`] for every instance of the frame (the result in instance
-    /// order) on up to [`FusedConfig::threads`] threads. Every instance works on its own
-    /// track's model, taken out of the map meanwhile and put back after, so the result is the
-    /// same on any number of threads. With two instances of one track (a tracker never gives
-    /// that) it runs on this thread, in order.
+    /// order) on up to [`FusedConfig::threads`] threads. The work is split by track: a job is
+    /// a track's instances, in order, with its model, taken out of the map meanwhile and put
+    /// back after (two instances of one track, which a tracker never gives, share the model in
+    /// turn, as on one thread). So the result is the same on any number of threads.
     fn estimate_instances(&mut self, ctx: &FrameContext<'_, '_>) -> Vec<InstanceOutcome> {
         let input = ctx.input;
-        let n = input.instances.len();
-        let track_ids: Vec<Option<TrackId>> = (0..n)
-            .map(|i| input.track_of(i).map(|t| t.track_id))
-            .collect();
-        let mut distinct: Vec<TrackId> = track_ids.iter().flatten().copied().collect();
-        distinct.sort_unstable();
-        let unique = distinct.windows(2).all(|w| w[0] != w[1]);
-        let threads = self.threads().min(n);
-        if threads <= 1 || !unique {
-            return (0..n)
-                .map(|index| {
-                    let mut slot = track_ids[index].and_then(|t| self.tracks.remove(&t));
-                    let outcome = estimate_instance(ctx, index, &mut slot, &mut self.points);
-                    if let (Some(t), Some(model)) = (track_ids[index], slot) {
-                        self.tracks.insert(t, model);
-                    }
-                    outcome
-                })
-                .collect();
+        let mut jobs: Vec<TrackJob> = Vec::new();
+        let mut job_of_track: HashMap<TrackId, usize> = HashMap::new();
+        for index in 0..input.instances.len() {
+            let track = input.track_of(index).map(|t| t.track_id);
+            if let Some(&job) = track.and_then(|t| job_of_track.get(&t)) {
+                jobs[job].indices.push(index);
+                continue;
+            }
+            if let Some(t) = track {
+                job_of_track.insert(t, jobs.len());
+            }
+            jobs.push(TrackJob {
+                track,
+                indices: vec![index],
+                model: track.and_then(|t| self.tracks.remove(&t)),
+            });
         }
-        let jobs: Vec<(usize, Option<TrackModel>)> = (0..n)
-            .map(|index| (index, track_ids[index].and_then(|t| self.tracks.remove(&t))))
-            .collect();
-        let jobs = std::sync::Mutex::new(jobs.into_iter());
+        let threads = self.threads().min(jobs.len());
+        let queue = std::sync::Mutex::new(jobs.into_iter());
         let work = || {
             let mut points = Vec::new();
-            let mut done = Vec::new();
+            let mut outcomes = Vec::new();
+            let mut models = Vec::new();
             // A poisoned lock means another worker panicked; the scope raises that panic.
-            while let Some((index, mut slot)) = jobs.lock().ok().and_then(|mut j| j.next()) {
-                let outcome = estimate_instance(ctx, index, &mut slot, &mut points);
-                done.push((index, outcome, slot));
+            while let Some(mut job) = queue.lock().ok().and_then(|mut q| q.next()) {
+                for &index in &job.indices {
+                    let outcome = estimate_instance(ctx, index, &mut job.model, &mut points);
+                    outcomes.push((index, outcome));
+                }
+                if let (Some(track), Some(model)) = (job.track, job.model) {
+                    models.push((track, model));
+                }
             }
-            done
+            (outcomes, models)
         };
-        let mut done: Vec<(usize, InstanceOutcome, Option<TrackModel>)> =
-            std::thread::scope(|scope| {
-                let helpers: Vec<_> = (1..threads).map(|_| scope.spawn(work)).collect();
-                let mut done = work();
-                for helper in helpers {
-                    match helper.join() {
-                        Ok(more) => done.extend(more),
-                        Err(panic) => std::panic::resume_unwind(panic),
+        let (mut outcomes, models) = std::thread::scope(|scope| {
+            let helpers: Vec<_> = (1..threads).map(|_| scope.spawn(work)).collect();
+            let (mut outcomes, mut models) = work();
+            for helper in helpers {
+                match helper.join() {
+                    Ok((more, more_models)) => {
+                        outcomes.extend(more);
+                        models.extend(more_models);
                     }
+                    Err(panic) => std::panic::resume_unwind(panic),
                 }
-                done
-            });
-        done.sort_unstable_by_key(|(index, _, _)| *index);
-        done.into_iter()
-            .map(|(index, outcome, slot)| {
-                if let (Some(t), Some(model)) = (track_ids[index], slot) {
-                    self.tracks.insert(t, model);
-                }
-                outcome
-            })
-            .collect()
+            }
+            (outcomes, models)
+        });
+        self.tracks.extend(models);
+        outcomes.sort_unstable_by_key(|(index, _)| *index);
+        outcomes.into_iter().map(|(_, outcome)| outcome).collect()
     }
 
     /// The threads the per-instance work runs on.
@@ -1043,10 +1054,7 @@ fn estimate_instance(
         let silhouette =
             |window| silhouette_radius_m(&kept, &along, fit, &ctx.camera_in_world, window);
         if let Some(r) = silhouette((mid - 1.0, mid + 1.0)) {
-            if model.silhouette_radii_m.len() == SILHOUETTES {
-                model.silhouette_radii_m.pop_front();
-            }
-            model.silhouette_radii_m.push_back(r);
+            push_bounded(&mut model.silhouette_radii_m, r, SILHOUETTES);
         }
         // The taper from the two halves (each 1.25 m, their centres 1.75 m apart).
         let lower = silhouette((mid - 1.5, mid - 0.25));
@@ -1054,12 +1062,8 @@ fn estimate_instance(
         if let (Some(a), Some(b)) = (lower, upper)
             && s1 - s0 > 3.0
         {
-            if model.silhouette_tapers.len() == SILHOUETTES {
-                model.silhouette_tapers.pop_front();
-            }
-            model
-                .silhouette_tapers
-                .push_back((b - a) / 1.75 * canonical_sign(&fit.axis));
+            let taper = (b - a) / 1.75 * canonical_sign(&fit.axis);
+            push_bounded(&mut model.silhouette_tapers, taper, SILHOUETTES);
         }
     }
     if !candidate {
@@ -1127,10 +1131,7 @@ fn estimate_instance(
         out.skips.add(SkipReason::DegenerateShape);
         return out;
     };
-    if model.recent_grips_in_world.len() == GRIP_HISTORY {
-        model.recent_grips_in_world.pop_front();
-    }
-    model.recent_grips_in_world.push_back(grip.point);
+    push_bounded(&mut model.recent_grips_in_world, grip.point, GRIP_HISTORY);
     let camera_from_world = pose.inverse();
     let grip_in_camera = camera_from_world * grip.point;
     let mut axis_in_camera = camera_from_world.rotation * fit.axis.into_inner();
@@ -1754,26 +1755,43 @@ mod tests {
             synthetic::log_on_ground(3, (5.5, 1.0), 1.3, 4.0, 0.2, 0.24),
             synthetic::log_on_ground(4, (3.6, -1.5), 1.8, 4.0, 0.18, 0.22),
         ];
-        let run = |threads: usize| {
+        // `shared`: the tracker gives logs 1 and 2 one track (a tracker should not; their
+        // instances then share the model in turn).
+        let run = |threads: usize, shared: bool| {
             let mut estimator = FusedEstimator::new(FusedConfig {
                 threads,
                 ..FusedConfig::default()
             });
             (0..8_u32)
                 .map(|frame| {
-                    let (f, instances, tracks) = view(&logs, frame);
+                    let (f, instances, mut tracks) = view(&logs, frame);
+                    if shared {
+                        for t in tracks.iter_mut().flatten() {
+                            if t.track_id == TrackId(2) {
+                                t.track_id = TrackId(1);
+                            }
+                        }
+                    }
                     estimate_frame(&mut estimator, &f, &instances, &tracks)
                 })
                 .collect::<Vec<_>>()
         };
-        let one = run(1);
-        assert!(
-            one.last().is_some_and(|o| o.estimates.len() >= 3),
-            "too few estimates to compare: {:?}",
-            one.last().map(|o| &o.skips)
-        );
-        for threads in [2, 3, 8] {
-            assert_eq!(run(threads), one, "{threads} threads");
+        for shared in [false, true] {
+            let one = run(1, shared);
+            assert!(
+                // Two logs on one track's model fit worse, so fewer estimates there.
+                one.last()
+                    .is_some_and(|o| o.estimates.len() >= if shared { 2 } else { 3 }),
+                "too few estimates to compare: {:?}",
+                one.last().map(|o| &o.skips)
+            );
+            for threads in [2, 3, 8] {
+                assert_eq!(
+                    run(threads, shared),
+                    one,
+                    "{threads} threads, shared {shared}"
+                );
+            }
         }
     }
 

@@ -658,7 +658,8 @@ impl OnnxSegmenter {
         if let Backend::OnnxRuntime { .. } = backend {
             // ONNX Runtime's pool threads spin after each run, waiting for more work, and so
             // take the cores the grip stage runs on next (measured: 13.4 ms for the fused
-            // method's grip stage on 2 cores beside spinning threads, 10.1 ms without).
+            // method's grip stage on 2 cores beside spinning threads, 10.6 ms without;
+            // docs/evaluation.md).
             builder = builder
                 .with_intra_op_spinning(false)
                 .map_err(|e| fail(e.to_string()))?
