@@ -9,8 +9,8 @@
 //! (`fused minus paper, paired`), the fused method on its default threads (the machine's
 //! cores; the line `1 thread minus paper` gives the CPU time it adds). The scene is
 //! `grip::synthetic::sixteen_logs()`: exact depth from a ray-cast, every log a grip candidate, so
-//! every mask is processed. Last, the fused method's cone fit alone on 1000 noisy points (no
-//! target: it tells a change to the fit from the rest). Plain `std::time::Instant` timing (no
+//! every mask is processed. Last, the fused method's cone fit alone on 1000 noisy points of a log
+//! and of a flat patch that is no log (no target: they tell a change to the fit from the rest). Plain `std::time::Instant` timing (no
 //! criterion: not a dependency).
 
 use std::hint::black_box;
@@ -314,13 +314,48 @@ fn bench_cone_fit() {
         fit.as_ref()
             .map_or(f64::NAN, |f| f.axis.dot(&axis).abs().min(1.0).acos())
     );
+    time_cone_fit("cone fit (1000 points)", &points, &towards_points, &config);
+    // A flat 2 x 0.5 m patch with the same noise (a wide face, two logs' tops): no log fits it,
+    // and the fit should find that out quickly.
+    let flat: Vec<FitPoint> = (0..1000)
+        .map(|_| FitPoint {
+            point: Point3::new(
+                rng.random_range(0.0..2.0),
+                5.0 + rng.random_range(0.0..0.5),
+                0.4 + rng.random_range(-0.05..0.05),
+            ),
+            weight: f64::from(rng.random_range(1..=20_u32)),
+        })
+        .collect();
+    let towards_flat = Vector3::new(0.0, 0.3, -1.0);
+    println!(
+        "cone fit, flat patch: {}",
+        match fit_cone(&flat, &towards_flat, None, &config) {
+            Ok(fit) => format!("a radius {:.3} m (expected a failure)", fit.radius_m),
+            Err(err) => format!("fails ({err})"),
+        }
+    );
+    time_cone_fit(
+        "flat patch fit (1000 points)",
+        &flat,
+        &towards_flat,
+        &config,
+    );
+}
+
+fn time_cone_fit(
+    name: &str,
+    points: &[FitPoint],
+    towards_points: &Vector3<f64>,
+    config: &ConeFitConfig,
+) {
     let runs = 300;
     let samples: Vec<Duration> = (0..runs)
         .map(|_| {
             let start = Instant::now();
-            let _ = black_box(fit_cone(black_box(&points), &towards_points, None, &config));
+            let _ = black_box(fit_cone(black_box(points), towards_points, None, config));
             start.elapsed()
         })
         .collect();
-    report("cone fit (1000 points)", runs, &summarise(&samples), None);
+    report(name, runs, &summarise(&samples), None);
 }

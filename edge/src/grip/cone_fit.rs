@@ -22,6 +22,9 @@ use super::ground::GroundPlane;
 /// docs/evaluation.md).
 const COVARIANCE_INFLATION: f64 = 16.0;
 
+/// A fit whose radius grows past this many times the largest radius is given up at once.
+const DIVERGED_RADIUS_FACTOR: f64 = 1.5;
+
 /// One surface point and its weight (e.g. how many observations a fused voxel holds).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FitPoint {
@@ -431,6 +434,14 @@ fn iterate(
         let shift = s_mid;
         state.c += state.d * shift;
         state.r0 += state.k * shift;
+        // Points flatter than any log (the tops of two logs side by side, a patch of a wide
+        // face) send the radius growing, iteration after iteration, to fail the range check
+        // below: stop as soon as it is well past the largest radius. (On the simulated dense
+        // pile with the trained model's masks, no fit that passed ever went above the largest
+        // radius on the way, and 2 in 5 fits were such; see docs/evaluation.md.)
+        if state.r0 > DIVERGED_RADIUS_FACTOR * config.max_radius_m {
+            return Err(ConeFitError::Diverged);
+        }
         // Converged: the axis moved less than 0.1 mm and turned less than 0.01 mrad.
         let small = step.fixed_rows::<2>(0).norm() < 1e-4
             && step.fixed_rows::<2>(2).norm() < 1e-5
@@ -598,5 +609,27 @@ mod tests {
             100
         ];
         assert!(fit_cone(&nan, &Vector3::z(), None, &config).is_err());
+    }
+
+    #[test]
+    fn a_flat_patch_is_not_a_log() {
+        // A 2 x 0.5 m patch, 1 cm of noise, seen from above: no cone of log size fits it.
+        let mut rng = SplitMix(11);
+        let mut unit = || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        let points: Vec<FitPoint> = (0..800)
+            .map(|_| FitPoint {
+                point: Point3::new(
+                    2.0 * unit(),
+                    5.0 + 0.5 * unit(),
+                    0.4 + 0.02 * (unit() - 0.5),
+                ),
+                weight: 1.0,
+            })
+            .collect();
+        let towards = Vector3::new(0.0, 0.3, -1.0);
+        assert_eq!(
+            fit_cone(&points, &towards, None, &ConeFitConfig::default()),
+            Err(ConeFitError::Diverged)
+        );
     }
 }
