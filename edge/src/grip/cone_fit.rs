@@ -22,6 +22,9 @@ use super::ground::GroundPlane;
 /// docs/evaluation.md).
 const COVARIANCE_INFLATION: f64 = 16.0;
 
+/// A fit has converged once its step is shorter than this many of its standard deviations.
+const CONVERGED_STEP_SIGMAS: f64 = 0.05;
+
 /// A fit whose radius grows past this many times the largest radius is given up at once.
 const DIVERGED_RADIUS_FACTOR: f64 = 1.5;
 
@@ -442,10 +445,15 @@ fn iterate(
         if state.r0 > DIVERGED_RADIUS_FACTOR * config.max_radius_m {
             return Err(ConeFitError::Diverged);
         }
-        // Converged: the axis moved less than 0.1 mm and turned less than 0.01 mrad.
-        let small = step.fixed_rows::<2>(0).norm() < 1e-4
-            && step.fixed_rows::<2>(2).norm() < 1e-5
-            && step[4].abs() < 1e-4;
+        // Converged: the step is a small part of the fit's own uncertainty (its length in the
+        // reported covariance's standard deviations), or the axis moved less than 0.1 mm and
+        // turned less than 0.01 mrad. (The reweighting makes the last steps shrink slowly, by
+        // about a quarter an iteration, long after they stopped mattering.)
+        let in_sigmas = step.dot(&(h_cov * step)).sqrt();
+        let small = in_sigmas < CONVERGED_STEP_SIGMAS
+            || (step.fixed_rows::<2>(0).norm() < 1e-4
+                && step.fixed_rows::<2>(2).norm() < 1e-5
+                && step[4].abs() < 1e-4);
         if small && iteration > 1 {
             break;
         }
