@@ -76,6 +76,10 @@ pub struct FusedConfig {
     /// Median distance (m) of a frame's points from the track's model above which the track is
     /// taken to have switched logs and its map restarts.
     pub track_switch_m: f64,
+    /// Once a track's model is seasoned, a frame's points farther than this from its surface
+    /// (or 3 residual sigmas, if more) are not its log's (a neighbour merged into the mask, a
+    /// mask that bleeds onto the next log) and are left out of its map and silhouettes (m).
+    pub surface_gate_m: f64,
     /// A track unseen for this many frames is forgotten.
     pub forget_track_frames: u64,
     /// The logs' nominal length (m), used to place an end that has not been seen; `None`: never.
@@ -125,6 +129,7 @@ impl Default for FusedConfig {
             min_raised_fraction: 0.35,
             raised_m: 0.06,
             track_switch_m: 0.12,
+            surface_gate_m: 0.05,
             forget_track_frames: 300,
             nominal_length_m: Some(4.0),
             length_tolerance_m: 0.2,
@@ -1046,6 +1051,16 @@ fn estimate_instance(
             model.reset();
         }
     }
+    // Points off a seasoned model's surface are another log's.
+    let kept: Vec<Point3<f64>> = match &model.fit {
+        Some(fit) if model.frames >= config.min_frames_fused => {
+            let gate = config.surface_gate_m.max(3.0 * fit.residual_sigma_m);
+            kept.into_iter()
+                .filter(|p| fit.residual_m(p).abs() < gate)
+                .collect()
+        }
+        _ => kept,
+    };
     model.add(&kept, frame_index, &config);
     if let Some(fit) = &model.fit {
         let [s0, s1] = fit.s_range_m;
@@ -1744,6 +1759,59 @@ mod tests {
         let (f, instances, tracks) = view(&[], 11);
         let out = estimate_frame(&mut estimator, &f, &instances, &tracks);
         assert!(out.bundles.is_empty() && out.proposal().is_none());
+    }
+
+    #[test]
+    fn a_neighbour_merged_into_the_mask_stays_out_of_the_model() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        // The near log of two touching ones; from frame 8 on the segmenter merges the far one
+        // into its mask (one instance for both, as a detector does with touching logs).
+        let near = synthetic::log_on_ground(1, (4.3, 0.0), half_pi, 4.0, 0.26, 0.3);
+        let far = synthetic::log_on_ground(2, (4.6, 0.0), half_pi, 4.0, 0.26, 0.3);
+        let truth = true_grip(&near);
+        let run = |config: FusedConfig| {
+            let mut estimator = FusedEstimator::new(config);
+            let mut errors = Vec::new();
+            for frame in 0..16_u32 {
+                let (f, mut instances, mut tracks) = view(&[near, far], frame);
+                let near_at = tracks
+                    .iter()
+                    .position(|t| t.as_ref().map(|t| t.track_id) == Some(TrackId(1)))
+                    .expect("near log seen");
+                if frame >= 8 {
+                    let far_at = 1 - near_at;
+                    let mut pixels = instances[near_at].pixels.clone();
+                    pixels.extend(&instances[far_at].pixels);
+                    let merged = Instance::from_pixels(0.9, pixels, f.intrinsics.width)
+                        .expect("merged mask");
+                    instances = vec![merged];
+                    tracks = vec![tracks[near_at]];
+                }
+                let out = estimate_frame(&mut estimator, &f, &instances, &tracks);
+                if frame >= 8
+                    && let Some(e) = out
+                        .estimates
+                        .iter()
+                        .find(|e| e.track_id == Some(TrackId(1)))
+                {
+                    errors.push((e.grip_point_in_world - truth).norm());
+                }
+            }
+            errors
+        };
+        let gated = run(FusedConfig::default());
+        assert!(gated.len() >= 6, "{} estimates: {gated:?}", gated.len());
+        assert!(
+            gated.iter().all(|&e| e < 0.05),
+            "grip errors with the far log merged in: {gated:?}"
+        );
+        // Without the gate the far log's points enter the near one's map and move its grip.
+        let ungated = run(FusedConfig {
+            surface_gate_m: f64::INFINITY,
+            ..FusedConfig::default()
+        });
+        let worst = ungated.iter().copied().fold(0.0, f64::max);
+        assert!(worst > 0.1, "without the gate: {ungated:?}");
     }
 
     #[test]
