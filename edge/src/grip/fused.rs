@@ -78,7 +78,8 @@ pub struct FusedConfig {
     pub track_switch_m: f64,
     /// Once a track's model is seasoned, a frame's points farther than this from its surface
     /// (or 3 residual sigmas, if more) are not its log's (a neighbour merged into the mask, a
-    /// mask that bleeds onto the next log) and are left out of its map and silhouettes (m).
+    /// mask that bleeds onto the next log) and are left out of its map (m). The silhouettes and
+    /// the ends still see them: a model that is off cannot narrow its own radius prior.
     pub surface_gate_m: f64,
     /// A track unseen for this many frames is forgotten.
     pub forget_track_frames: u64,
@@ -1051,17 +1052,16 @@ fn estimate_instance(
             model.reset();
         }
     }
-    // Points off a seasoned model's surface are another log's.
-    let kept: Vec<Point3<f64>> = match &model.fit {
+    // Points off a seasoned model's surface are another log's: they stay out of the map.
+    match &model.fit {
         Some(fit) if model.frames >= config.min_frames_fused => {
             let gate = config.surface_gate_m.max(3.0 * fit.residual_sigma_m);
-            kept.into_iter()
-                .filter(|p| fit.residual_m(p).abs() < gate)
-                .collect()
+            points.clear();
+            points.extend(kept.iter().filter(|p| fit.residual_m(p).abs() < gate));
+            model.add(points, frame_index, &config);
         }
-        _ => kept,
-    };
-    model.add(&kept, frame_index, &config);
+        _ => model.add(&kept, frame_index, &config),
+    }
     if let Some(fit) = &model.fit {
         let [s0, s1] = fit.s_range_m;
         let mid = 0.5 * (s0 + s1);
