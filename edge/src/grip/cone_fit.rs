@@ -439,9 +439,9 @@ fn iterate(
         state.r0 += state.k * shift;
         // Points flatter than any log (the tops of two logs side by side, a patch of a wide
         // face) send the radius growing, iteration after iteration, to fail the range check
-        // below: stop as soon as it is well past the largest radius. (On the simulated dense
-        // pile with the trained model's masks, no fit that passed ever went above the largest
-        // radius on the way, and 2 in 5 fits were such; see docs/evaluation.md.)
+        // below: stop as soon as it is well past the largest radius. (Counted on the simulated
+        // dense pile with the trained model's masks: no fit that passed went above the largest
+        // radius on the way; see docs/evaluation.md.)
         if state.r0 > DIVERGED_RADIUS_FACTOR * config.max_radius_m {
             return Err(ConeFitError::Diverged);
         }
