@@ -10,8 +10,8 @@
 //! cores; the line `1 thread minus paper` gives the CPU time it adds). The scene is
 //! `grip::synthetic::sixteen_logs()`: exact depth from a ray-cast, every log a grip candidate, so
 //! every mask is processed. Last, the fused method's cone fit alone on 1000 noisy points of a log
-//! and of a flat patch that is no log (no target: they tell a change to the fit from the rest). Plain `std::time::Instant` timing (no
-//! criterion: not a dependency).
+//! and of a flat patch that is no log (no target: they tell a change to the fit from the rest).
+//! Plain `std::time::Instant` timing (no criterion: not a dependency).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
