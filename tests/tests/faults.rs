@@ -1841,10 +1841,11 @@ fn take_signed_control(
     vec![request, semi, other_under_same_seq]
 }
 
-/// The edge's frame rate in the flood test: one this 2-core machine holds with other builds
-/// running (the sparse experiment's own 13.5 Hz is CPU-bound here and swings with the
-/// neighbours' load), so that a drop measures the flood.
-const FLOOD_RATE_HZ: &str = "6";
+/// The edge's frame rate in the flood test: one this 2-core machine holds with half a core to
+/// spare, so that a drop measures the flood and not the machine. The sparse experiment's own
+/// 13.5 Hz is CPU-bound here; at 6 Hz the test build's edge took 90-100 % of a core before the
+/// flood, and one CI run on a slow phase saw 6.0 Hz fall to 4.5 Hz during it.
+const FLOOD_RATE_HZ: &str = "3";
 
 /// The edge's frame rate (over status periods that began 1.5 s in) and its CPU share (of one
 /// core) over a window of `length`, while `body` runs at its start.
