@@ -1130,7 +1130,12 @@ fn estimate_instance(
     }
     let seasoned = model.frames >= config.min_frames_fused;
     observe_ends(model, &fit, &kept, input, pose);
-    let Some(whole) = whole_log(&fit, &model.seen_ends, &config) else {
+    // The priors' taper is along `start_axis`; the fit may have turned the axis round.
+    let prior_taper = priors
+        .taper
+        .map(|(taper, _)| taper * start_axis.dot(&fit.axis).signum());
+    let cog_taper = centre_of_gravity_taper(prior_taper, fit.taper);
+    let Some(whole) = whole_log(&fit, &model.seen_ends, &config, cog_taper) else {
         out.skips.add(SkipReason::DegenerateShape);
         return out;
     };
@@ -1296,8 +1301,28 @@ fn observe_ends(
     });
 }
 
-/// The whole log from the fit and the ends seen.
-fn whole_log(fit: &ConeFit, seen_ends: &[Point3<f64>], config: &FusedConfig) -> Option<LogModel> {
+/// The taper (radius change per metre along the fit's axis) that places the centre of gravity:
+/// the prior's (its size nominal, its sign from the silhouettes) when the fit's own taper has
+/// the same sign, else the fit's (`None`: the fit's).
+///
+/// A one-sided view lets a fit trade taper for the axis's tilt, and the fused fits flatten it:
+/// on the dense pile's seed 7 (logs of 0.0094 per metre), fits gave 0.0025-0.0048 against the
+/// prior's 0.007, and so put the centre of gravity 6-15 cm toward the small end (a centimetre of
+/// radius difference moves it about 4.4 cm on a 4 m log). When the two signs disagree, which end
+/// is the large one is in doubt, and the fit's smaller taper keeps the centre of gravity nearer
+/// the middle (docs/evaluation.md).
+fn centre_of_gravity_taper(prior_taper: Option<f64>, fit_taper: f64) -> Option<f64> {
+    prior_taper.filter(|t| t * fit_taper > 0.0)
+}
+
+/// The whole log from the fit and the ends seen; its end radii from the fit's radius at the
+/// middle and `cog_taper` when given (see [`centre_of_gravity_taper`]), else the fit's taper.
+fn whole_log(
+    fit: &ConeFit,
+    seen_ends: &[Point3<f64>],
+    config: &FusedConfig,
+    cog_taper: Option<f64>,
+) -> Option<LogModel> {
     let [s_lo, s_hi] = fit.s_range_m;
     let seen = |s: f64| seen_ends.iter().any(|e| (fit.s_of(e) - s).abs() < 0.15);
     let (lo_seen, hi_seen) = (seen(s_lo), seen(s_hi));
@@ -1312,7 +1337,14 @@ fn whole_log(fit: &ConeFit, seen_ends: &[Point3<f64>], config: &FusedConfig) -> 
         Some(_) => (s_lo, s_hi, [true, true]),
         None => (s_lo, s_hi, [lo_seen, hi_seen]),
     };
-    let (ra, rb) = (fit.radius_at_m(a), fit.radius_at_m(b));
+    let (ra, rb) = match cog_taper {
+        Some(taper) => {
+            let mid = 0.5 * (a + b);
+            let r_mid = fit.radius_at_m(mid);
+            (r_mid + taper * (a - mid), r_mid + taper * (b - mid))
+        }
+        None => (fit.radius_at_m(a), fit.radius_at_m(b)),
+    };
     if !(ra > 0.0 && rb > 0.0 && b > a) {
         return None;
     }
@@ -1879,6 +1911,54 @@ mod tests {
         e.grasp_probability = Some(0.99);
         e.candidate = false;
         assert!(!estimator.proposable(&e));
+    }
+
+    #[test]
+    fn a_flattened_fit_takes_the_priors_taper_for_the_centre_of_gravity() {
+        // A 4 m log along x whose fit flattened its taper to 0.002 per metre.
+        let fit = ConeFit {
+            point_on_axis: Point3::new(1.0, 2.0, 0.3),
+            axis: Vector3::x_axis(),
+            radius_m: 0.12,
+            taper: 0.002,
+            s_range_m: [-2.0, 2.0],
+            residual_sigma_m: 0.01,
+            ground_contact: false,
+            covariance: nalgebra::Matrix6::identity() * 1e-6,
+            basis: [Vector3::y(), Vector3::z()],
+        };
+        let config = FusedConfig::default();
+        let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
+        let cog_x = |taper: Option<f64>| {
+            let m = whole_log(&fit, &seen, &config, taper).unwrap();
+            let length = (m.large_end - m.small_end).norm();
+            let from_small =
+                frustum_centroid_from_small_end_m(length, m.small_radius_m, m.large_radius_m);
+            (
+                m,
+                m.small_end.x + from_small * (m.large_end.x - m.small_end.x).signum(),
+            )
+        };
+        // The prior agrees in sign: its taper sets the radii (the radius at the middle kept)
+        // and moves the centre of gravity further toward the large end.
+        let taper = centre_of_gravity_taper(Some(0.007), fit.taper);
+        assert_eq!(taper, Some(0.007));
+        let (with_prior, cog_prior) = cog_x(taper);
+        assert!((with_prior.large_radius_m - with_prior.small_radius_m - 0.028).abs() < 1e-9);
+        assert!((with_prior.large_radius_m + with_prior.small_radius_m - 0.24).abs() < 1e-9);
+        assert!(
+            (with_prior.large_end.x - 3.0).abs() < 1e-9,
+            "{with_prior:?}"
+        );
+        let (as_fitted, cog_fitted) = cog_x(None);
+        assert!((as_fitted.large_radius_m - as_fitted.small_radius_m - 0.008).abs() < 1e-9);
+        assert!(
+            cog_fitted > 1.0 && cog_prior > cog_fitted + 0.05,
+            "{cog_prior} {cog_fitted}"
+        );
+        // The prior disagrees: the large end is in doubt, the fit's taper stays.
+        assert_eq!(centre_of_gravity_taper(Some(-0.007), fit.taper), None);
+        assert_eq!(centre_of_gravity_taper(None, fit.taper), None);
     }
 
     #[test]
