@@ -102,7 +102,8 @@ pub struct FusedConfig {
     pub max_taper: f64,
     /// The logs' taper, radius change per metre: mean and sigma of its size; its sign (which
     /// end is the large one) comes from the silhouettes. The centre of gravity moves about 5 cm
-    /// per centimetre of radius difference, which the fit alone measures too coarsely.
+    /// per centimetre of radius difference, which the fit alone measures too coarsely (the
+    /// whole-log model's end radii take this taper when the fit's agrees in sign).
     /// Default: Japanese cedar, 0.8-2 cm per metre in diameter (docs/simulator.md). `None`: the
     /// taper as measured.
     pub nominal_taper: Option<[f64; 2]>,
@@ -1306,9 +1307,9 @@ fn observe_ends(
 /// the same sign, else the fit's (`None`: the fit's).
 ///
 /// A one-sided view lets a fit trade taper for the axis's tilt, and the fused fits flatten it:
-/// on the dense pile's seed 7 (logs of 0.0094 per metre), fits gave 0.0025-0.0048 against the
-/// prior's 0.007, and so put the centre of gravity 6-15 cm toward the small end (a centimetre of
-/// radius difference moves it about 4.4 cm on a 4 m log). When the two signs disagree, which end
+/// on the dense pile's seed 7 (logs of 0.0082-0.0094 per metre), fits gave as little as 0.0025
+/// against the prior's 0.007, and so put the centre of gravity up to 15 cm toward the small end
+/// (a centimetre of radius difference moves it about 4.4 cm on a 4 m log). When the two signs disagree, which end
 /// is the large one is in doubt, and the fit's smaller taper keeps the centre of gravity nearer
 /// the middle (docs/evaluation.md).
 fn centre_of_gravity_taper(prior_taper: Option<f64>, fit_taper: f64) -> Option<f64> {
@@ -1673,9 +1674,10 @@ mod tests {
             last_across < 0.02,
             "across the log: {last_across} m at the end: {across:?}"
         );
-        // Along the log the centre of gravity is only as good as the taper (see the docs).
+        // Along the log the centre of gravity is only as good as the taper: with the fit's own
+        // (flattened) taper it stayed 0.13 m off, with the prior's it is under 2 cm (the docs).
         let last_along = mean(&along[along.len() - 5..]);
-        assert!(last_along < 0.25, "along the log: {along:?}");
+        assert!(last_along < 0.05, "along the log: {along:?}");
         assert_eq!(ends.last(), Some(&[true, true]));
         // Bounded memory: the map is voxels, not every point of every frame.
         assert!(estimator.fused_voxels(TrackId(1)) <= FusedConfig::default().max_voxels_per_log);
