@@ -50,7 +50,9 @@ pub struct ConeFitConfig {
     /// Contact prior: sigma (m) of `height(axis) - radius` at both ends of a log on the ground.
     pub ground_contact_sigma_m: f64,
     /// The contact prior is used only when a free fit puts the axis within this distance of
-    /// "resting on the ground" (logs on other logs are not pulled down).
+    /// "resting on the ground" (logs on other logs are not pulled down) and, given a radius
+    /// measured apart from the fit ([`ShapePriors::radius_m`]), its top within this distance
+    /// plus 4 of that radius's sigmas of two such radii.
     pub ground_contact_max_gap_m: f64,
     /// A fit outside these radii is a failure.
     pub min_radius_m: f64,
@@ -210,6 +212,9 @@ pub fn fit_cone_with(
         config.taper_prior_sigma = sigma;
     }
     let config = &config;
+    let measured_radius = priors
+        .radius_m
+        .filter(|(radius, sigma)| radius.is_finite() && *sigma > 0.0);
     let usable: Vec<FitPoint> = points
         .iter()
         .copied()
@@ -232,7 +237,9 @@ pub fn fit_cone_with(
         let (_, fit) = iterate(&usable, state, with_ground, config)?;
         // Still resting on the ground (or still not)?
         let keep = match ground {
-            Some(plane) => fit.ground_contact == contact_plausible(&fit, plane, config),
+            Some(plane) => {
+                fit.ground_contact == contact_plausible(&fit, plane, measured_radius, config)
+            }
             None => !fit.ground_contact,
         };
         if keep {
@@ -270,18 +277,36 @@ pub fn fit_cone_with(
     };
     let (state, free) = iterate(&usable, initial, None, config)?;
     match ground {
-        Some(plane) if contact_plausible(&free, plane, config) => {
+        Some(plane) if contact_plausible(&free, plane, measured_radius, config) => {
             Ok(iterate(&usable, state, Some(plane), config)?.1)
         }
         _ => Ok(free),
     }
 }
 
-/// Whether `fit` rests on `plane`: the axis at the middle of the log about one radius up.
-fn contact_plausible(fit: &ConeFit, plane: &GroundPlane, config: &ConeFitConfig) -> bool {
+/// Whether `fit` rests on `plane`: the axis at the middle of the log about one radius up, and,
+/// with a radius measured apart from the fit (`measured_radius`: mean, sigma), its top about
+/// two of those radii up.
+///
+/// The second test is needed because a one-sided fit trades radius for axis depth: a log on
+/// top of others, fitted with twice its radius, has its axis about one (wrong) radius above the
+/// ground, and the contact prior would then hold that radius. Its top, which the points show,
+/// is far above two measured radii.
+fn contact_plausible(
+    fit: &ConeFit,
+    plane: &GroundPlane,
+    measured_radius: Option<(f64, f64)>,
+    config: &ConeFitConfig,
+) -> bool {
     let mid = 0.5 * (fit.s_range_m[0] + fit.s_range_m[1]);
-    let gap = plane.height_m(&fit.axis_point(mid)) - fit.radius_at_m(mid);
-    gap.abs() < config.ground_contact_max_gap_m
+    let axis_height = plane.height_m(&fit.axis_point(mid));
+    let radius = fit.radius_at_m(mid);
+    let gap = axis_height - radius;
+    let top_fits = measured_radius.is_none_or(|(measured, sigma)| {
+        let top = axis_height + radius;
+        (top - 2.0 * measured).abs() < config.ground_contact_max_gap_m + 4.0 * sigma
+    });
+    gap.abs() < config.ground_contact_max_gap_m && top_fits
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -617,6 +642,51 @@ mod tests {
             100
         ];
         assert!(fit_cone(&nan, &Vector3::z(), None, &config).is_err());
+    }
+
+    #[test]
+    fn a_log_on_other_logs_is_not_held_to_the_ground() {
+        let ground = GroundPlane {
+            normal: Vector3::z(),
+            offset_m: 0.0,
+            inliers: 100,
+        };
+        let config = ConeFitConfig::default();
+        let fit_at = |axis_height_m: f64, radius_m: f64| ConeFit {
+            point_on_axis: Point3::new(0.0, 5.0, axis_height_m),
+            axis: Vector3::x_axis(),
+            radius_m,
+            taper: 0.0,
+            s_range_m: [-2.0, 2.0],
+            residual_sigma_m: 0.03,
+            ground_contact: false,
+            covariance: Matrix6::identity() * 1e-6,
+            basis: [Vector3::y(), Vector3::z()],
+        };
+        // A 12 cm log on top of others, its top 0.48 m up, fitted one-sided with twice its
+        // radius: the axis is one (wrong) radius above the ground.
+        let doubled = fit_at(0.25, 0.23);
+        assert!(contact_plausible(&doubled, &ground, None, &config));
+        assert!(!contact_plausible(
+            &doubled,
+            &ground,
+            Some((0.12, 0.015)),
+            &config
+        ));
+        // A log on the ground, its silhouette a little narrow (occluded): still resting.
+        let resting = fit_at(0.14, 0.14);
+        assert!(contact_plausible(
+            &resting,
+            &ground,
+            Some((0.11, 0.015)),
+            &config
+        ));
+        assert!(!contact_plausible(
+            &fit_at(0.40, 0.14),
+            &ground,
+            None,
+            &config
+        ));
     }
 
     #[test]
