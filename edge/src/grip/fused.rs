@@ -101,9 +101,9 @@ pub struct FusedConfig {
     /// Largest taper (radius change per metre) of a fit taken for a log (cedar: under 0.01).
     pub max_taper: f64,
     /// The logs' taper, radius change per metre: mean and sigma of its size; its sign (which
-    /// end is the large one) comes from the silhouettes. The centre of gravity moves about 5 cm
-    /// per centimetre of radius difference, which the fit alone measures too coarsely (the
-    /// whole-log model's end radii take this taper when the fit's agrees in sign).
+    /// end is the large one) comes from the silhouettes. The centre of gravity of a 4 m log
+    /// moves about 4.4 cm per centimetre of radius difference, which the fit alone measures too
+    /// coarsely (the whole-log model's end radii take this taper when the fit's agrees in sign).
     /// Default: Japanese cedar, 0.8-2 cm per metre in diameter (docs/simulator.md). `None`: the
     /// taper as measured.
     pub nominal_taper: Option<[f64; 2]>,
@@ -1309,9 +1309,9 @@ fn observe_ends(
 /// A one-sided view lets a fit trade taper for the axis's tilt, and the fused fits flatten it:
 /// on the dense pile's seed 7 (logs of 0.0082-0.0094 per metre), fits gave as little as 0.0025
 /// against the prior's 0.007, and so put the centre of gravity up to 15 cm toward the small end
-/// (a centimetre of radius difference moves it about 4.4 cm on a 4 m log). When the two signs disagree, which end
-/// is the large one is in doubt, and the fit's smaller taper keeps the centre of gravity nearer
-/// the middle (docs/evaluation.md).
+/// (a centimetre of radius difference moves it about 4.4 cm on a 4 m log). When the two signs
+/// disagree, which end is the large one is in doubt, and the fit's smaller taper keeps the
+/// centre of gravity nearer the middle (docs/evaluation.md).
 fn centre_of_gravity_taper(prior_taper: Option<f64>, fit_taper: f64) -> Option<f64> {
     prior_taper.filter(|t| t * fit_taper > 0.0)
 }
