@@ -109,6 +109,23 @@ pub struct ConeFit {
 }
 
 impl ConeFit {
+    /// A fit along x through `point_on_axis`, 4 m long (`s` from -2 to 2 m), with a tight
+    /// covariance: a fixture for the tests of what is made of a fit.
+    #[cfg(test)]
+    pub(crate) fn along_x(point_on_axis: Point3<f64>, radius_m: f64, taper: f64) -> Self {
+        Self {
+            point_on_axis,
+            axis: Vector3::x_axis(),
+            radius_m,
+            taper,
+            s_range_m: [-2.0, 2.0],
+            residual_sigma_m: 0.02,
+            ground_contact: false,
+            covariance: Matrix6::identity() * 1e-6,
+            basis: [Vector3::y(), Vector3::z()],
+        }
+    }
+
     pub fn radius_at_m(&self, s_m: f64) -> f64 {
         self.radius_m + self.taper * s_m
     }
@@ -197,10 +214,11 @@ pub fn fit_cone_with(
     config: &ConeFitConfig,
 ) -> Result<ConeFit, ConeFitError> {
     let mut config = *config;
-    if let Some((radius, sigma)) = priors.radius_m
-        && radius.is_finite()
-        && sigma > 0.0
-    {
+    // A radius measured apart from the fit: the radius prior, and a check of ground contact.
+    let measured_radius = priors
+        .radius_m
+        .filter(|(radius, sigma)| radius.is_finite() && *sigma > 0.0);
+    if let Some((radius, sigma)) = measured_radius {
         config.radius_prior_m = radius;
         config.radius_prior_sigma_m = sigma;
     }
@@ -212,9 +230,6 @@ pub fn fit_cone_with(
         config.taper_prior_sigma = sigma;
     }
     let config = &config;
-    let measured_radius = priors
-        .radius_m
-        .filter(|(radius, sigma)| radius.is_finite() && *sigma > 0.0);
     let usable: Vec<FitPoint> = points
         .iter()
         .copied()
@@ -652,16 +667,8 @@ mod tests {
             inliers: 100,
         };
         let config = ConeFitConfig::default();
-        let fit_at = |axis_height_m: f64, radius_m: f64| ConeFit {
-            point_on_axis: Point3::new(0.0, 5.0, axis_height_m),
-            axis: Vector3::x_axis(),
-            radius_m,
-            taper: 0.0,
-            s_range_m: [-2.0, 2.0],
-            residual_sigma_m: 0.03,
-            ground_contact: false,
-            covariance: Matrix6::identity() * 1e-6,
-            basis: [Vector3::y(), Vector3::z()],
+        let fit_at = |axis_height_m: f64, radius_m: f64| {
+            ConeFit::along_x(Point3::new(0.0, 5.0, axis_height_m), radius_m, 0.0)
         };
         // A 12 cm log on top of others, its top 0.48 m up, fitted one-sided with twice its
         // radius: the axis is one (wrong) radius above the ground.

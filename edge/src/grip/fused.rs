@@ -1918,17 +1918,7 @@ mod tests {
     #[test]
     fn a_flattened_fit_takes_the_priors_taper_for_the_centre_of_gravity() {
         // A 4 m log along x whose fit flattened its taper to 0.002 per metre.
-        let fit = ConeFit {
-            point_on_axis: Point3::new(1.0, 2.0, 0.3),
-            axis: Vector3::x_axis(),
-            radius_m: 0.12,
-            taper: 0.002,
-            s_range_m: [-2.0, 2.0],
-            residual_sigma_m: 0.01,
-            ground_contact: false,
-            covariance: nalgebra::Matrix6::identity() * 1e-6,
-            basis: [Vector3::y(), Vector3::z()],
-        };
+        let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.002);
         let config = FusedConfig::default();
         let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
         let cog_x = |taper: Option<f64>| {
