@@ -126,6 +126,11 @@ impl ConeFit {
         }
     }
 
+    /// Standard deviation of `taper` from the fit's covariance (per metre).
+    pub fn taper_sigma(&self) -> f64 {
+        self.covariance[(5, 5)].max(0.0).sqrt()
+    }
+
     pub fn radius_at_m(&self, s_m: f64) -> f64 {
         self.radius_m + self.taper * s_m
     }

@@ -1135,7 +1135,7 @@ fn estimate_instance(
     let prior_taper = priors
         .taper
         .map(|(taper, _)| taper * start_axis.dot(&fit.axis).signum());
-    let cog_taper = centre_of_gravity_taper(prior_taper, fit.taper);
+    let cog_taper = centre_of_gravity_taper(prior_taper, fit.taper, fit.taper_sigma());
     let Some(whole) = whole_log(&fit, &model.seen_ends, &config, cog_taper) else {
         out.skips.add(SkipReason::DegenerateShape);
         return out;
@@ -1304,16 +1304,23 @@ fn observe_ends(
 
 /// The taper (radius change per metre along the fit's axis) that places the centre of gravity:
 /// the prior's (its size nominal, its sign from the silhouettes) when the fit's own taper has
-/// the same sign, else the fit's (`None`: the fit's).
+/// the same sign or is within two of its standard deviations (`fit_taper_sigma`) of zero, else
+/// the fit's (`None`: the fit's).
 ///
 /// A one-sided view lets a fit trade taper for the axis's tilt, and the fused fits flatten it:
 /// on the dense pile's seed 7 (logs of 0.0082-0.0094 per metre), fits gave as little as 0.0025
 /// against the prior's 0.007, and so put the centre of gravity up to 15 cm toward the small end
-/// (a centimetre of radius difference moves it about 4.4 cm on a 4 m log). When the two signs
-/// disagree, which end is the large one is in doubt, and the fit's smaller taper keeps the
-/// centre of gravity nearer the middle (docs/evaluation.md).
-fn centre_of_gravity_taper(prior_taper: Option<f64>, fit_taper: f64) -> Option<f64> {
-    prior_taper.filter(|t| t * fit_taper > 0.0)
+/// (a centimetre of radius difference moves it about 4.4 cm on a 4 m log). A fit's taper about
+/// zero says nothing of which end is the large one, and taking its sign then swung one log's
+/// centre of gravity 20 cm along its axis from frame to frame (docs/evaluation.md). Only a fit
+/// whose taper is clearly of the other sign puts the large end in doubt; then the fit's taper
+/// keeps the centre of gravity nearer the middle.
+fn centre_of_gravity_taper(
+    prior_taper: Option<f64>,
+    fit_taper: f64,
+    fit_taper_sigma: f64,
+) -> Option<f64> {
+    prior_taper.filter(|t| t * fit_taper > 0.0 || fit_taper.abs() < 2.0 * fit_taper_sigma)
 }
 
 /// The whole log from the fit and the ends seen; its end radii from the fit's radius at the
@@ -1918,7 +1925,8 @@ mod tests {
     #[test]
     fn a_flattened_fit_takes_the_priors_taper_for_the_centre_of_gravity() {
         // A 4 m log along x whose fit flattened its taper to 0.002 per metre.
-        let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.002);
+        let mut fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.002);
+        fit.covariance[(5, 5)] = 0.0005_f64.powi(2);
         let config = FusedConfig::default();
         let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
         let cog_x = |taper: Option<f64>| {
@@ -1933,7 +1941,7 @@ mod tests {
         };
         // The prior agrees in sign: its taper sets the radii (the radius at the middle kept)
         // and moves the centre of gravity further toward the large end.
-        let taper = centre_of_gravity_taper(Some(0.007), fit.taper);
+        let taper = centre_of_gravity_taper(Some(0.007), fit.taper, fit.taper_sigma());
         assert_eq!(taper, Some(0.007));
         let (with_prior, cog_prior) = cog_x(taper);
         assert!((with_prior.large_radius_m - with_prior.small_radius_m - 0.028).abs() < 1e-9);
@@ -1948,9 +1956,56 @@ mod tests {
             cog_fitted > 1.0 && cog_prior > cog_fitted + 0.05,
             "{cog_prior} {cog_fitted}"
         );
-        // The prior disagrees: the large end is in doubt, the fit's taper stays.
-        assert_eq!(centre_of_gravity_taper(Some(-0.007), fit.taper), None);
-        assert_eq!(centre_of_gravity_taper(None, fit.taper), None);
+        // The prior disagrees with a fit's taper well clear of zero (0.002 against a standard
+        // deviation of 0.0005): the large end is in doubt, the fit's taper stays.
+        assert!((fit.taper_sigma() - 0.0005).abs() < 1e-12);
+        assert_eq!(
+            centre_of_gravity_taper(Some(-0.007), fit.taper, fit.taper_sigma()),
+            None
+        );
+        assert_eq!(
+            centre_of_gravity_taper(None, fit.taper, fit.taper_sigma()),
+            None
+        );
+    }
+
+    #[test]
+    fn a_fit_taper_about_zero_does_not_overrule_the_priors_sign() {
+        // The fit's taper is -0.001 against a standard deviation of 0.003: it does not say
+        // which end is the large one, so the silhouettes' sign stands.
+        let mut fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, -0.001);
+        fit.covariance[(5, 5)] = 0.003_f64.powi(2);
+        let sigma = fit.taper_sigma();
+        assert_eq!(
+            centre_of_gravity_taper(Some(0.007), fit.taper, sigma),
+            Some(0.007)
+        );
+        let config = FusedConfig::default();
+        let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
+        let with_prior = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
+        assert!(
+            with_prior.large_end.x > with_prior.small_end.x,
+            "{with_prior:?}"
+        );
+        let as_fitted = whole_log(&fit, &seen, &config, None).unwrap();
+        assert!(
+            as_fitted.large_end.x < as_fitted.small_end.x,
+            "{as_fitted:?}"
+        );
+        // The same taper with a tight fit (standard deviation 0.0002) is clearly of the other
+        // sign: the fit's taper stays.
+        fit.covariance[(5, 5)] = 0.0002_f64.powi(2);
+        assert_eq!(
+            centre_of_gravity_taper(Some(0.007), fit.taper, fit.taper_sigma()),
+            None
+        );
+        // Nor does a NaN variance make a prior certain or uncertain by accident: it reads as
+        // zero spread, so only the sign test decides.
+        fit.covariance[(5, 5)] = f64::NAN;
+        assert_eq!(
+            centre_of_gravity_taper(Some(0.007), fit.taper, fit.taper_sigma()),
+            None
+        );
     }
 
     #[test]
