@@ -1135,7 +1135,8 @@ fn estimate_instance(
     let prior_taper = priors
         .taper
         .map(|(taper, _)| taper * start_axis.dot(&fit.axis).signum());
-    let cog_taper = centre_of_gravity_taper(prior_taper, fit.taper, fit.taper_sigma());
+    let (cog_taper, taper_p_wrong) =
+        centre_of_gravity_taper(prior_taper, taper_p_wrong, fit.taper, fit.taper_sigma());
     let Some(whole) = whole_log(&fit, &model.seen_ends, &config, cog_taper) else {
         out.skips.add(SkipReason::DegenerateShape);
         return out;
@@ -1302,25 +1303,33 @@ fn observe_ends(
     });
 }
 
-/// The taper (radius change per metre along the fit's axis) that places the centre of gravity:
-/// the prior's (its size nominal, its sign from the silhouettes) when the fit's own taper has
-/// the same sign or is within two of its standard deviations (`fit_taper_sigma`) of zero, else
-/// the fit's (`None`: the fit's).
+/// The taper (radius change per metre along the fit's axis) that places the centre of gravity,
+/// and the probability that it puts the large end at the wrong end.
+///
+/// The taper is the prior's (its size nominal, its sign from the silhouettes; `prior_p_wrong`
+/// the doubt about that sign) when the fit's own taper has the same sign or is within two of
+/// its standard deviations (`fit_taper_sigma`) of zero, else the fit's (`None`: the fit's).
 ///
 /// A one-sided view lets a fit trade taper for the axis's tilt, and the fused fits flatten it:
 /// on the dense pile's seed 7 (logs of 0.0082-0.0094 per metre), fits gave as little as 0.0025
 /// against the prior's 0.007, and so put the centre of gravity up to 15 cm toward the small end
 /// (a centimetre of radius difference moves it about 4.4 cm on a 4 m log). A fit's taper about
 /// zero says nothing of which end is the large one, and taking its sign then swung one log's
-/// centre of gravity 20 cm along its axis from frame to frame (docs/evaluation.md). Only a fit
-/// whose taper is clearly of the other sign puts the large end in doubt; then the fit's taper
-/// keeps the centre of gravity nearer the middle.
+/// centre of gravity 20 cm along its axis from frame to frame (docs/evaluation.md). A fit whose
+/// taper is clearly of the other sign, or no prior at all, leaves the large end in doubt: the
+/// fit's taper keeps the centre of gravity nearer the middle, and the doubt is an even chance.
 fn centre_of_gravity_taper(
     prior_taper: Option<f64>,
+    prior_p_wrong: f64,
     fit_taper: f64,
     fit_taper_sigma: f64,
-) -> Option<f64> {
-    prior_taper.filter(|t| t * fit_taper > 0.0 || fit_taper.abs() < 2.0 * fit_taper_sigma)
+) -> (Option<f64>, f64) {
+    match prior_taper {
+        Some(t) if t * fit_taper > 0.0 || fit_taper.abs() < 2.0 * fit_taper_sigma => {
+            (Some(t), prior_p_wrong)
+        }
+        _ => (None, 0.5),
+    }
 }
 
 /// The whole log from the fit and the ends seen; its end radii from the fit's radius at the
@@ -1384,6 +1393,21 @@ fn up_perpendicular(axis: &Vector3<f64>) -> Option<Vector3<f64>> {
     (WORLD_UP - axis * WORLD_UP.dot(axis)).try_normalize(1e-6)
 }
 
+/// How far from the middle a log of `length_m` with the mean radius of `small_radius_m` and
+/// `large_radius_m` and a taper of `taper` (radius change per metre) has its centre of gravity.
+fn nominal_centre_of_gravity_offset_m(
+    length_m: f64,
+    small_radius_m: f64,
+    large_radius_m: f64,
+    taper: f64,
+) -> f64 {
+    let mean = 0.5 * (small_radius_m + large_radius_m);
+    let half_change = 0.5 * taper.abs() * length_m;
+    let small = (mean - half_change).max(0.1 * mean);
+    let large = mean + half_change;
+    (frustum_centroid_from_small_end_m(length_m, small, large) - 0.5 * length_m).abs()
+}
+
 /// The grip on the top surface above the centre of gravity, its uncertainty and probability.
 fn grip_of(
     whole: &LogModel,
@@ -1442,9 +1466,16 @@ fn grip_of(
         [SIGMA_FLOOR_UNSUPPORTED_M; 2]
     };
     // Which end is the large one decides on which side of the middle the centre of gravity
-    // lies: a wrong taper sign moves it by twice its offset from the middle.
+    // lies. With probability `taper_p_wrong` the truth is on the other side, as far as a log
+    // of the nominal taper puts it (`nominal_offset`), else on this side at that distance: the
+    // mean square of the model's error along the axis. A model about the middle (a flat fit
+    // taper, the sign unknown) is thus as uncertain as a nominal log's offset.
     let offset = (from_small - 0.5 * length).abs();
-    let flip_var = taper_p_wrong * (1.0 - taper_p_wrong) * (2.0 * offset).powi(2);
+    let nominal_offset = config.nominal_taper.map_or(offset, |[size, _]| {
+        nominal_centre_of_gravity_offset_m(length, whole.small_radius_m, whole.large_radius_m, size)
+    });
+    let flip_var = (1.0 - taper_p_wrong) * (offset - nominal_offset).powi(2)
+        + taper_p_wrong * (offset + nominal_offset).powi(2);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
     // At least as uncertain as the recent grips wander.
     let sigma_m = [
@@ -1941,8 +1972,9 @@ mod tests {
         };
         // The prior agrees in sign: its taper sets the radii (the radius at the middle kept)
         // and moves the centre of gravity further toward the large end.
-        let taper = centre_of_gravity_taper(Some(0.007), fit.taper, fit.taper_sigma());
-        assert_eq!(taper, Some(0.007));
+        let (taper, p_wrong) =
+            centre_of_gravity_taper(Some(0.007), 0.1, fit.taper, fit.taper_sigma());
+        assert_eq!((taper, p_wrong), (Some(0.007), 0.1));
         let (with_prior, cog_prior) = cog_x(taper);
         assert!((with_prior.large_radius_m - with_prior.small_radius_m - 0.028).abs() < 1e-9);
         assert!((with_prior.large_radius_m + with_prior.small_radius_m - 0.24).abs() < 1e-9);
@@ -1957,15 +1989,16 @@ mod tests {
             "{cog_prior} {cog_fitted}"
         );
         // The prior disagrees with a fit's taper well clear of zero (0.002 against a standard
-        // deviation of 0.0005): the large end is in doubt, the fit's taper stays.
+        // deviation of 0.0005): the large end is in doubt (an even chance), the fit's taper
+        // stays. So without a prior.
         assert!((fit.taper_sigma() - 0.0005).abs() < 1e-12);
         assert_eq!(
-            centre_of_gravity_taper(Some(-0.007), fit.taper, fit.taper_sigma()),
-            None
+            centre_of_gravity_taper(Some(-0.007), 0.1, fit.taper, fit.taper_sigma()),
+            (None, 0.5)
         );
         assert_eq!(
-            centre_of_gravity_taper(None, fit.taper, fit.taper_sigma()),
-            None
+            centre_of_gravity_taper(None, 0.5, fit.taper, fit.taper_sigma()),
+            (None, 0.5)
         );
     }
 
@@ -1977,8 +2010,8 @@ mod tests {
         fit.covariance[(5, 5)] = 0.003_f64.powi(2);
         let sigma = fit.taper_sigma();
         assert_eq!(
-            centre_of_gravity_taper(Some(0.007), fit.taper, sigma),
-            Some(0.007)
+            centre_of_gravity_taper(Some(0.007), 0.02, fit.taper, sigma),
+            (Some(0.007), 0.02)
         );
         let config = FusedConfig::default();
         let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
@@ -1993,19 +2026,42 @@ mod tests {
             "{as_fitted:?}"
         );
         // The same taper with a tight fit (standard deviation 0.0002) is clearly of the other
-        // sign: the fit's taper stays.
+        // sign: the fit's taper stays, and the large end is in doubt.
         fit.covariance[(5, 5)] = 0.0002_f64.powi(2);
         assert_eq!(
-            centre_of_gravity_taper(Some(0.007), fit.taper, fit.taper_sigma()),
-            None
+            centre_of_gravity_taper(Some(0.007), 0.02, fit.taper, fit.taper_sigma()),
+            (None, 0.5)
         );
         // Nor does a NaN variance make a prior certain or uncertain by accident: it reads as
         // zero spread, so only the sign test decides.
         fit.covariance[(5, 5)] = f64::NAN;
         assert_eq!(
-            centre_of_gravity_taper(Some(0.007), fit.taper, fit.taper_sigma()),
-            None
+            centre_of_gravity_taper(Some(0.007), 0.02, fit.taper, fit.taper_sigma()),
+            (None, 0.5)
         );
+    }
+
+    #[test]
+    fn a_large_end_in_doubt_makes_the_grip_uncertain_along_the_axis() {
+        // A 4 m log of radius 0.12 m, both ends seen, its fit's taper about zero.
+        let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.0005);
+        let config = FusedConfig::default();
+        let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
+        // A nominal log (0.007 a metre) has its centre of gravity 10-20 cm off the middle.
+        let offset = nominal_centre_of_gravity_offset_m(4.0, 0.106, 0.134, 0.007);
+        assert!(offset > 0.1 && offset < 0.2, "{offset}");
+        // The silhouettes' sign, certain: the seen ends' 7 cm decide the axial sigma.
+        let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
+        let sure = grip_of(&known, &fit, 0.0, &[], &config).unwrap();
+        assert!(sure.sigma_m[1] < 0.08, "{:?}", sure.sigma_m);
+        // No sign: the model about the middle, the truth a nominal offset to either side.
+        let flat = whole_log(&fit, &seen, &config, None).unwrap();
+        let unsure = grip_of(&flat, &fit, 0.5, &[], &config).unwrap();
+        assert!(unsure.sigma_m[1] >= offset, "{:?}", unsure.sigma_m);
+        // Over the proposal's 10 cm: such a log waits until its large end is known.
+        assert!(unsure.sigma_m[1] > 0.1);
+        // The radial and vertical sigmas do not depend on it.
+        assert!((unsure.sigma_m[0] - sure.sigma_m[0]).abs() < 1e-3);
     }
 
     #[test]
