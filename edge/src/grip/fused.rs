@@ -103,9 +103,12 @@ pub struct FusedConfig {
     /// The logs' taper, radius change per metre: mean and sigma of its size; its sign (which
     /// end is the large one) comes from the silhouettes. The centre of gravity of a 4 m log
     /// moves about 4.4 cm per centimetre of radius difference, which the fit alone measures too
-    /// coarsely (the whole-log model's end radii take this taper when the fit's agrees in sign).
-    /// Default: Japanese cedar, 0.8-2 cm per metre in diameter (docs/simulator.md). `None`: the
-    /// taper as measured.
+    /// coarsely (the whole-log model's end radii take this taper when the fit's agrees in sign
+    /// or is about zero, see `centre_of_gravity_taper`). Its size also sets how far from the
+    /// middle the centre of gravity may lie when the large end is in doubt, for the axial sigma
+    /// (`grip_of`). Default: Japanese cedar, 0.8-2 cm per metre in diameter
+    /// (docs/simulator.md). `None`: the taper as measured, and the model's own offset of the
+    /// centre of gravity stands for that distance.
     pub nominal_taper: Option<[f64; 2]>,
     /// Bundle grips around the proposed log and its neighbours (`None`: single logs only).
     pub bundles: Option<BundleConfig>,
@@ -1307,8 +1310,11 @@ fn observe_ends(
 /// and the probability that it puts the large end at the wrong end.
 ///
 /// The taper is the prior's (its size nominal, its sign from the silhouettes; `prior_p_wrong`
-/// the doubt about that sign) when the fit's own taper has the same sign or is within two of
-/// its standard deviations (`fit_taper_sigma`) of zero, else the fit's (`None`: the fit's).
+/// the doubt about that sign) when the fit's taper has the same sign or is less than two of
+/// its standard deviations (`fit_taper_sigma`) from zero, else the fit's (`None`: the fit's).
+/// The fit itself holds a taper prior of that sign (`cone_fit`), so its sigma is at most the
+/// prior's, and a fit that still comes out clearly of the other sign has been pulled back
+/// toward the prior already.
 ///
 /// A one-sided view lets a fit trade taper for the axis's tilt, and the fused fits flatten it:
 /// on the dense pile's seed 7 (logs of 0.0082-0.0094 per metre), fits gave as little as 0.0025
@@ -1394,7 +1400,8 @@ fn up_perpendicular(axis: &Vector3<f64>) -> Option<Vector3<f64>> {
 }
 
 /// How far from the middle a log of `length_m` with the mean radius of `small_radius_m` and
-/// `large_radius_m` and a taper of `taper` (radius change per metre) has its centre of gravity.
+/// `large_radius_m` and a taper of `taper` (radius change per metre) has its centre of gravity
+/// (its small end's radius kept at a tenth of the mean or more).
 fn nominal_centre_of_gravity_offset_m(
     length_m: f64,
     small_radius_m: f64,
@@ -1469,7 +1476,8 @@ fn grip_of(
     // lies. With probability `taper_p_wrong` the truth is on the other side, as far as a log
     // of the nominal taper puts it (`nominal_offset`), else on this side at that distance: the
     // mean square of the model's error along the axis. A model about the middle (a flat fit
-    // taper, the sign unknown) is thus as uncertain as a nominal log's offset.
+    // taper, the sign unknown) is thus as uncertain as a nominal log's offset (without
+    // `nominal_taper`, its own offset stands for the nominal one).
     let offset = (from_small - 0.5 * length).abs();
     let nominal_offset = config.nominal_taper.map_or(offset, |[size, _]| {
         nominal_centre_of_gravity_offset_m(length, whole.small_radius_m, whole.large_radius_m, size)
