@@ -2066,8 +2066,13 @@ mod tests {
         let flat = whole_log(&fit, &seen, &config, None).unwrap();
         let unsure = grip_of(&flat, &fit, 0.5, &[], &config).unwrap();
         assert!(unsure.sigma_m[1] >= offset, "{:?}", unsure.sigma_m);
-        // Over the proposal's 10 cm: such a log waits until its large end is known.
-        assert!(unsure.sigma_m[1] > 0.1);
+        // Over the proposal's limit (10 cm): such a log waits until its large end is known.
+        assert!(
+            unsure.sigma_m[1] > config.max_sigma_m[1],
+            "{:?}",
+            unsure.sigma_m
+        );
+        assert!(sure.sigma_m[1] < config.max_sigma_m[1]);
         // The radial and vertical sigmas do not depend on it.
         assert!((unsure.sigma_m[0] - sure.sigma_m[0]).abs() < 1e-3);
     }
