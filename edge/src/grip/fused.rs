@@ -1399,16 +1399,11 @@ fn up_perpendicular(axis: &Vector3<f64>) -> Option<Vector3<f64>> {
     (WORLD_UP - axis * WORLD_UP.dot(axis)).try_normalize(1e-6)
 }
 
-/// How far from the middle a log of `length_m` with the mean radius of `small_radius_m` and
-/// `large_radius_m` and a taper of `taper` (radius change per metre) has its centre of gravity
-/// (its small end's radius kept at a tenth of the mean or more).
-fn nominal_centre_of_gravity_offset_m(
-    length_m: f64,
-    small_radius_m: f64,
-    large_radius_m: f64,
-    taper: f64,
-) -> f64 {
-    let mean = 0.5 * (small_radius_m + large_radius_m);
+/// How far from the middle a log of `length_m`, mean radius `mean_radius_m` and taper `taper`
+/// (radius change per metre) has its centre of gravity (its small end's radius kept at a tenth
+/// of the mean or more).
+fn nominal_centre_of_gravity_offset_m(length_m: f64, mean_radius_m: f64, taper: f64) -> f64 {
+    let mean = mean_radius_m;
     let half_change = 0.5 * taper.abs() * length_m;
     let small = (mean - half_change).max(0.1 * mean);
     let large = mean + half_change;
@@ -1480,7 +1475,8 @@ fn grip_of(
     // `nominal_taper`, its own offset stands for the nominal one).
     let offset = (from_small - 0.5 * length).abs();
     let nominal_offset = config.nominal_taper.map_or(offset, |[size, _]| {
-        nominal_centre_of_gravity_offset_m(length, whole.small_radius_m, whole.large_radius_m, size)
+        let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
+        nominal_centre_of_gravity_offset_m(length, mean_radius, size)
     });
     let flip_var = (1.0 - taper_p_wrong) * (offset - nominal_offset).powi(2)
         + taper_p_wrong * (offset + nominal_offset).powi(2);
@@ -1998,14 +1994,14 @@ mod tests {
         );
         // The prior disagrees with a fit's taper well clear of zero (0.002 against a standard
         // deviation of 0.0005): the large end is in doubt (an even chance), the fit's taper
-        // stays. So without a prior.
+        // stays. So without a prior, whatever doubt is passed in.
         assert!((fit.taper_sigma() - 0.0005).abs() < 1e-12);
         assert_eq!(
             centre_of_gravity_taper(Some(-0.007), 0.1, fit.taper, fit.taper_sigma()),
             (None, 0.5)
         );
         assert_eq!(
-            centre_of_gravity_taper(None, 0.5, fit.taper, fit.taper_sigma()),
+            centre_of_gravity_taper(None, 0.1, fit.taper, fit.taper_sigma()),
             (None, 0.5)
         );
     }
@@ -2056,7 +2052,7 @@ mod tests {
         let config = FusedConfig::default();
         let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
         // A nominal log (0.007 a metre) has its centre of gravity 10-20 cm off the middle.
-        let offset = nominal_centre_of_gravity_offset_m(4.0, 0.106, 0.134, 0.007);
+        let offset = nominal_centre_of_gravity_offset_m(4.0, 0.12, 0.007);
         assert!(offset > 0.1 && offset < 0.2, "{offset}");
         // The silhouettes' sign, certain: the seen ends' 7 cm decide the axial sigma.
         let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
