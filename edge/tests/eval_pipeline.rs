@@ -194,6 +194,10 @@ fn estimate_lines_recompute_the_figures() {
             let [axial, radial, vertical] = l.error.expect("a scored line has its error");
             assert!((axial - e.axial_m).abs() < 1e-9 && (radial - e.radial_m).abs() < 1e-9);
             assert!((vertical - e.vertical_m).abs() < 1e-9);
+            // So are the true log it was scored against and the axis's error.
+            assert_eq!(l.true_log, Some(e.log_id), "{name}: frame {}", l.frame);
+            let [roll, yaw] = l.axis_error_rad.expect("a scored line has its axis error");
+            assert!((roll - e.roll_rad).abs() < 1e-9 && (yaw - e.yaw_rad).abs() < 1e-9);
             acc.add(&e);
         }
         let s = acc.summary();

@@ -108,6 +108,13 @@ pub struct EstimateLine {
     /// for the scored estimates (candidates and proposals).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<[f64; 3]>,
+    /// The simulator's id of the true log `error` is measured against (the nearest one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub true_log: Option<u16>,
+    /// The estimated axis's error against that log's (roll about radial, yaw about vertical;
+    /// rad).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis_error_rad: Option<[f64; 2]>,
     /// The same error in the machine frame: the estimate taken back into the camera through
     /// the frame's SLAM pose and out through the true pose (SLAM drift removed), when the
     /// source knows the true pose.
@@ -132,6 +139,8 @@ impl EstimateLine {
             grasp_probability: e.grasp_probability,
             ends_seen: e.log_model.map(|m| m.ends_seen),
             error: None,
+            true_log: None,
+            axis_error_rad: None,
             machine_error: None,
         }
     }
@@ -252,6 +261,8 @@ impl MethodState {
             if let Some(sink) = hooks.estimates.as_mut() {
                 let mut line = EstimateLine::new(frame, self.estimator.name(), e, proposed);
                 line.error = error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
+                line.true_log = error.map(|x| x.log_id);
+                line.axis_error_rad = error.map(|x| [x.roll_rad, x.yaw_rad]);
                 line.machine_error = machine_error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
                 write_line(&mut **sink, &line)?;
             }
