@@ -46,6 +46,7 @@ use super::{
     GripEstimate, GripEstimator, GripInput, GripOutput, SelectionConfig, SkipCounts, SkipReason,
 };
 use crate::cloud::DepthCloud;
+use crate::frame::Instance;
 use crate::track::TrackId;
 
 /// The fused method's parameters.
@@ -110,6 +111,11 @@ pub struct FusedConfig {
     /// (docs/simulator.md). `None`: the taper as measured, and the model's own offset of the
     /// centre of gravity stands for that distance.
     pub nominal_taper: Option<[f64; 2]>,
+    /// An instance with more than this share of its mask pixels inside better-scored
+    /// instances' masks is a duplicate (a learnt segmenter's second detection of a log, or a
+    /// fragment of it such as its lower half) and is skipped. A pixel two kept masks share is
+    /// neither's. Above 1: no instance is a duplicate.
+    pub max_mask_overlap: f64,
     /// Bundle grips around the proposed log and its neighbours (`None`: single logs only).
     pub bundles: Option<BundleConfig>,
     /// Threads the logs of a frame are estimated on (0: the machine's cores). The estimates
@@ -145,6 +151,7 @@ impl Default for FusedConfig {
             max_axis_tilt_rad: 0.15,
             max_taper: 0.02,
             nominal_taper: Some([0.007, 0.002]),
+            max_mask_overlap: 0.6,
             bundles: Some(BundleConfig::default()),
             threads: 0,
         }
@@ -245,6 +252,13 @@ struct TrackModel {
 
 /// Silhouette radius measurements a track keeps.
 const SILHOUETTES: usize = 40;
+/// The part of a silhouette taper's error (radius change per metre) that is the same in every
+/// frame: a neighbour that hides one half's edge, a mask that stops short or bleeds at one
+/// end. On the dense pile the median over 40 frames missed the true taper by up to 0.01 with
+/// the oracle segmenter (two of five logs of the wrong sign or about zero) and by 0.008 with
+/// the ONNX model (docs/evaluation.md), while its spread over the frames gave a standard
+/// error of 0.0005.
+const SILHOUETTE_TAPER_SYSTEMATIC: f64 = 0.002;
 /// Grip estimates a track keeps for their scatter.
 const GRIP_HISTORY: usize = 10;
 
@@ -283,8 +297,9 @@ impl TrackModel {
                 let n = t.len() as f64;
                 let mean = t.iter().sum::<f64>() / n;
                 let sd = (t.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
-                // Standard error of a median: 1.25 sd / sqrt(n).
-                let se = (1.2533 * sd / n.sqrt()).max(1e-6);
+                // Standard error of a median: 1.25 sd / sqrt(n), and the error that more
+                // frames do not average out.
+                let se = (1.2533 * sd / n.sqrt()).hypot(SILHOUETTE_TAPER_SYSTEMATIC);
                 p_wrong = normal_cdf(-median.abs() / se);
                 let along = median * canonical_sign(axis);
                 priors.taper = Some(match nominal_taper {
@@ -581,6 +596,14 @@ impl TrackModel {
     }
 }
 
+/// The label of pixels under instance `index` (see [`FusedEstimator::label_pixels`]).
+fn label_of(index: usize) -> u16 {
+    u16::try_from(index + 1).map_or(CONTESTED - 1, |l| l.min(CONTESTED - 1))
+}
+
+/// The label of a pixel several instances claim.
+const CONTESTED: u16 = u16::MAX;
+
 fn voxel_key(p: &Point3<f64>, inv_voxel: f64) -> u64 {
     let q = |v: f64| ((v * inv_voxel).floor() as i64 & 0x1F_FFFF) as u64;
     q(p.x) << 42 | q(p.y) << 21 | q(p.z)
@@ -618,6 +641,38 @@ impl FusedEstimator {
     /// Voxels of the fused map of `track`.
     pub fn fused_voxels(&self, track: TrackId) -> usize {
         self.tracks.get(&track).map_or(0, |t| t.voxels.len())
+    }
+
+    /// Fills `self.labels` (per pixel: [`label_of`] the instance it belongs to, 0 for none,
+    /// [`CONTESTED`] for a pixel two instances claim) and returns per instance whether it is a
+    /// duplicate: more than `max_mask_overlap` of its pixels already claimed by better-scored
+    /// instances. A duplicate claims no pixels. A pixel two masks claim is neither's (a dilated
+    /// mask's edge on its neighbour, the seam of two learnt masks) and not the ground's.
+    fn label_pixels(&mut self, instances: &[Instance], pixel_count: usize) -> Vec<bool> {
+        self.labels.clear();
+        self.labels.resize(pixel_count, 0);
+        let mut order: Vec<usize> = (0..instances.len()).collect();
+        order.sort_by(|&a, &b| instances[b].score.total_cmp(&instances[a].score));
+        let mut duplicates = vec![false; instances.len()];
+        for index in order {
+            let instance = &instances[index];
+            let claimed = instance
+                .pixels
+                .iter()
+                .filter(|&&p| self.labels.get(p as usize).is_some_and(|&c| c != 0))
+                .count();
+            if claimed as f64 > self.config.max_mask_overlap * instance.pixels.len() as f64 {
+                duplicates[index] = true;
+                continue;
+            }
+            let label = label_of(index);
+            for &p in &instance.pixels {
+                if let Some(c) = self.labels.get_mut(p as usize) {
+                    *c = if *c == 0 { label } else { CONTESTED };
+                }
+            }
+        }
+        duplicates
     }
 }
 
@@ -680,16 +735,7 @@ impl GripEstimator for FusedEstimator {
         let frame_index = frame.index;
 
         // 1. Ground samples outside every mask.
-        self.labels.clear();
-        self.labels.resize(k.pixel_count(), 0);
-        for (index, instance) in input.instances.iter().enumerate() {
-            let label = u16::try_from(index + 1).unwrap_or(u16::MAX);
-            for &p in &instance.pixels {
-                if let Some(c) = self.labels.get_mut(p as usize) {
-                    *c = label;
-                }
-            }
-        }
+        let duplicates = self.label_pixels(input.instances, k.pixel_count());
         let stride = config.ground_stride_px.max(1);
         let mut samples = GroundSamples {
             uv: Vec::new(),
@@ -717,6 +763,7 @@ impl GripEstimator for FusedEstimator {
         let context = FrameContext {
             input,
             labels: &labels,
+            duplicates: &duplicates,
             samples: &samples,
             global,
             camera_in_world,
@@ -833,6 +880,9 @@ impl GripEstimator for FusedEstimator {
 /// What [`estimate_instance`] needs of the frame (shared, read-only, by every thread).
 struct FrameContext<'a, 'i> {
     input: &'a GripInput<'i>,
+    /// Per instance: whether it duplicates better-scored ones (see
+    /// [`FusedConfig::max_mask_overlap`]).
+    duplicates: &'a [bool],
     /// Per pixel, 1 + the index of the instance whose mask covers it.
     labels: &'a [u16],
     samples: &'a GroundSamples,
@@ -960,6 +1010,10 @@ fn estimate_instance(
         out.skips.add(SkipReason::NotTracked);
         return out;
     };
+    if ctx.duplicates.get(index).copied().unwrap_or(false) {
+        out.skips.add(SkipReason::DuplicateMask);
+        return out;
+    }
     let candidate = track.is_candidate();
     if !candidate {
         out.skips.add(SkipReason::NotTrackedInPreviousFrame);
@@ -979,7 +1033,7 @@ fn estimate_instance(
         out.skips.add(SkipReason::MaskOutsideImage);
         return out;
     }
-    let label = u16::try_from(index + 1).unwrap_or(u16::MAX);
+    let label = label_of(index);
     points.clear();
     points.extend(
         pixels
@@ -1425,7 +1479,21 @@ fn grip_of(
     let s_small = fit.s_of(&whole.small_end);
     let direction = along / length;
     let sign = direction.dot(&fit.axis).signum();
-    let s_cog = s_small + sign * from_small;
+    // Which end is the large one decides on which side of the middle the centre of gravity
+    // lies. With probability `taper_p_wrong` the other end is: the centre of gravity is then
+    // as far on the other side as a log of the nominal taper puts it (`nominal_offset`), else
+    // that far on this side (the model's own offset when no nominal taper is set). The grip
+    // goes to the mean of the two, (1 - 2p) times the offset from the middle, and the mean
+    // square of the error along the axis is 4 p (1 - p) times its square: a log whose large
+    // end is an even chance is gripped at its middle, as uncertain as the offset.
+    let offset = (from_small - 0.5 * length).abs();
+    let nominal_offset = config.nominal_taper.map_or(offset, |[size, _]| {
+        let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
+        nominal_centre_of_gravity_offset_m(length, mean_radius, size)
+    });
+    let p = taper_p_wrong.clamp(0.0, 1.0);
+    let s_cog = s_small + sign * (0.5 * length + (1.0 - 2.0 * p) * nominal_offset);
+    let flip_var = 4.0 * p * (1.0 - p) * nominal_offset.powi(2);
     // The grip point as a function of the fit's parameters, for the uncertainty.
     let grip_at = |delta: &Vector6<f64>| -> Option<Point3<f64>> {
         let (c, d, r0, k) = fit.perturbed(delta);
@@ -1467,19 +1535,6 @@ fn grip_of(
     } else {
         [SIGMA_FLOOR_UNSUPPORTED_M; 2]
     };
-    // Which end is the large one decides on which side of the middle the centre of gravity
-    // lies. With probability `taper_p_wrong` the truth is on the other side, as far as a log
-    // of the nominal taper puts it (`nominal_offset`), else on this side at that distance: the
-    // mean square of the model's error along the axis. A model about the middle (a flat fit
-    // taper, the sign unknown) is thus as uncertain as a nominal log's offset (without
-    // `nominal_taper`, its own offset stands for the nominal one).
-    let offset = (from_small - 0.5 * length).abs();
-    let nominal_offset = config.nominal_taper.map_or(offset, |[size, _]| {
-        let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
-        nominal_centre_of_gravity_offset_m(length, mean_radius, size)
-    });
-    let flip_var = (1.0 - taper_p_wrong) * (offset - nominal_offset).powi(2)
-        + taper_p_wrong * (offset + nominal_offset).powi(2);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
     // At least as uncertain as the recent grips wander.
     let sigma_m = [
@@ -1577,7 +1632,7 @@ pub fn grasp_probability(grapple: &Grapple, radius_m: f64, sigmas: [f64; 4]) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frame::{CameraIntrinsics, Frame, Instance, LogTruth};
+    use crate::frame::{CameraIntrinsics, Frame, LogTruth};
     use crate::grip::estimate_frame;
     use crate::grip::synthetic::{self, Scene};
     use crate::track::TrackedInstance;
@@ -1870,24 +1925,32 @@ mod tests {
                         .iter()
                         .find(|e| e.track_id == Some(TrackId(1)))
                 {
-                    errors.push((e.grip_point_in_world - truth).norm());
+                    // The log lies along y: across it (x, z), along it (y) and its sigma.
+                    let d = e.grip_point_in_world - truth;
+                    let sigma_axial = e.sigma_m.expect("a sigma")[1];
+                    errors.push((d.x.hypot(d.z), d.y, sigma_axial));
                 }
             }
             errors
         };
         let gated = run(FusedConfig::default());
         assert!(gated.len() >= 6, "{} estimates: {gated:?}", gated.len());
+        // The far log's points stay out: the grip does not move across the log, and along it
+        // it is off by no more than its own axial sigma says (a frame whose fit puts the
+        // large end in doubt grips the middle, and says so).
         assert!(
-            gated.iter().all(|&e| e < 0.05),
-            "grip errors with the far log merged in: {gated:?}"
+            gated
+                .iter()
+                .all(|&(across, along, sigma)| across < 0.03 && along.abs() < sigma.min(0.15)),
+            "grip errors (across, along, axial sigma; m) with the far log merged in: {gated:?}"
         );
         // Without the gate the far log's points enter the near one's map and move its grip.
         let ungated = run(FusedConfig {
             surface_gate_m: f64::INFINITY,
             ..FusedConfig::default()
         });
-        let worst = ungated.iter().copied().fold(0.0, f64::max);
-        assert!(worst > 0.1, "without the gate: {ungated:?}");
+        let worst = ungated.iter().map(|e| e.0).fold(0.0, f64::max);
+        assert!(worst > 0.06, "without the gate: {ungated:?}");
     }
 
     #[test]
@@ -2071,6 +2134,40 @@ mod tests {
         assert!(sure.sigma_m[1] < config.max_sigma_m[1]);
         // The radial and vertical sigmas do not depend on it.
         assert!((unsure.sigma_m[0] - sure.sigma_m[0]).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_fragment_inside_a_better_mask_is_a_duplicate_and_a_shared_pixel_is_nobodys() {
+        let width = 100;
+        let instance = |score: f32, pixels: std::ops::Range<u32>| {
+            Instance::from_pixels(score, pixels.collect(), width).expect("pixels")
+        };
+        // Not in score order: the lower half of the whole log (B) lies inside it (A); D shares
+        // a sixth of its pixels with A; C is apart.
+        let instances = [
+            instance(0.8, 550..600),  // B: 50 of 50 inside A
+            instance(0.9, 500..600),  // A
+            instance(0.7, 590..650),  // D: 10 of 60 inside A
+            instance(0.95, 800..900), // C
+        ];
+        let mut fused = FusedEstimator::new(FusedConfig::default());
+        let duplicates = fused.label_pixels(&instances, 100 * 10);
+        assert_eq!(duplicates, [true, false, false, false]);
+        let label = |p: usize| fused.labels[p];
+        assert_eq!(label(560), 2, "B's pixels are A's");
+        assert_eq!(label(595), CONTESTED, "a pixel A and D share is neither's");
+        assert_eq!(label(620), 3);
+        assert_eq!(label(850), 4);
+        assert_eq!(label(0), 0);
+        // Above 1 nothing is a duplicate, and every shared pixel is contested.
+        let mut all = FusedEstimator::new(FusedConfig {
+            max_mask_overlap: 1.5,
+            ..FusedConfig::default()
+        });
+        assert_eq!(all.label_pixels(&instances, 1000), [false; 4]);
+        assert_eq!(all.labels[560], CONTESTED);
+        assert_eq!(all.labels[520], 2);
+        assert_eq!(all.labels[595], CONTESTED);
     }
 
     #[test]

@@ -72,11 +72,14 @@ pub enum SkipReason {
     GroundLike,
     /// Selection: the method's grasp probability is below its threshold.
     Uncertain,
+    /// Instance: most of its mask lies inside a better-scored instance's mask (a fragment or a
+    /// second detection of the same log).
+    DuplicateMask,
 }
 
 impl SkipReason {
     /// Every reason, in declaration order.
-    pub const ALL: [Self; 14] = [
+    pub const ALL: [Self; 15] = [
         Self::BadPose,
         Self::BadDepthImage,
         Self::NoValidDepth,
@@ -91,6 +94,7 @@ impl SkipReason {
         Self::LowScore,
         Self::GroundLike,
         Self::Uncertain,
+        Self::DuplicateMask,
     ];
 
     /// Stable snake-case name for reports.
@@ -110,6 +114,7 @@ impl SkipReason {
             Self::LowScore => "low_score",
             Self::GroundLike => "ground_like",
             Self::Uncertain => "uncertain",
+            Self::DuplicateMask => "duplicate_mask",
         }
     }
 
@@ -474,7 +479,10 @@ pub(crate) mod tests {
             a.iter().collect::<Vec<_>>(),
             vec![(SkipReason::BadPose, 1), (SkipReason::EmptyMask, 2)]
         );
-        assert_eq!(SkipReason::ALL.len(), SkipReason::Uncertain as usize + 1);
+        assert_eq!(
+            SkipReason::ALL.len(),
+            SkipReason::DuplicateMask as usize + 1
+        );
         assert_eq!(SkipReason::TooFewPoints.to_string(), "too_few_points");
     }
 }
