@@ -114,7 +114,7 @@ pub struct FusedConfig {
     /// An instance with more than this share of its mask pixels inside better-scored
     /// instances' masks is a duplicate (a learnt segmenter's second detection of a log, or a
     /// fragment of it such as its lower half) and is skipped. A pixel two kept masks share is
-    /// neither's. Above 1: no instance is a duplicate.
+    /// the better-scored one's. Above 1: no instance is a duplicate.
     pub max_mask_overlap: f64,
     /// Bundle grips around the proposed log and its neighbours (`None`: single logs only).
     pub bundles: Option<BundleConfig>,
@@ -598,11 +598,8 @@ impl TrackModel {
 
 /// The label of pixels under instance `index` (see [`FusedEstimator::label_pixels`]).
 fn label_of(index: usize) -> u16 {
-    u16::try_from(index + 1).map_or(CONTESTED - 1, |l| l.min(CONTESTED - 1))
+    u16::try_from(index + 1).unwrap_or(u16::MAX)
 }
-
-/// The label of a pixel several instances claim.
-const CONTESTED: u16 = u16::MAX;
 
 fn voxel_key(p: &Point3<f64>, inv_voxel: f64) -> u64 {
     let q = |v: f64| ((v * inv_voxel).floor() as i64 & 0x1F_FFFF) as u64;
@@ -643,11 +640,12 @@ impl FusedEstimator {
         self.tracks.get(&track).map_or(0, |t| t.voxels.len())
     }
 
-    /// Fills `self.labels` (per pixel: [`label_of`] the instance it belongs to, 0 for none,
-    /// [`CONTESTED`] for a pixel two instances claim) and returns per instance whether it is a
-    /// duplicate: more than `max_mask_overlap` of its pixels already claimed by better-scored
-    /// instances. A duplicate claims no pixels. A pixel two masks claim is neither's (a dilated
-    /// mask's edge on its neighbour, the seam of two learnt masks) and not the ground's.
+    /// Fills `self.labels` (per pixel: [`label_of`] the instance it belongs to, 0 for none),
+    /// best-scored instance first, and returns per instance whether it is a duplicate: more
+    /// than `max_mask_overlap` of its pixels already claimed by better-scored instances. A
+    /// duplicate claims no pixels; a pixel two kept masks claim is the better one's. (Leaving
+    /// such pixels to neither starved a thin log between two dilated neighbours: on the dense
+    /// pile's hook run 4 logs were lifted instead of 6, docs/evaluation.md.)
     fn label_pixels(&mut self, instances: &[Instance], pixel_count: usize) -> Vec<bool> {
         self.labels.clear();
         self.labels.resize(pixel_count, 0);
@@ -667,8 +665,10 @@ impl FusedEstimator {
             }
             let label = label_of(index);
             for &p in &instance.pixels {
-                if let Some(c) = self.labels.get_mut(p as usize) {
-                    *c = if *c == 0 { label } else { CONTESTED };
+                if let Some(c) = self.labels.get_mut(p as usize)
+                    && *c == 0
+                {
+                    *c = label;
                 }
             }
         }
@@ -2137,7 +2137,7 @@ mod tests {
     }
 
     #[test]
-    fn a_fragment_inside_a_better_mask_is_a_duplicate_and_a_shared_pixel_is_nobodys() {
+    fn a_fragment_inside_a_better_mask_is_a_duplicate_and_a_shared_pixel_the_better_ones() {
         let width = 100;
         let instance = |score: f32, pixels: std::ops::Range<u32>| {
             Instance::from_pixels(score, pixels.collect(), width).expect("pixels")
@@ -2155,19 +2155,23 @@ mod tests {
         assert_eq!(duplicates, [true, false, false, false]);
         let label = |p: usize| fused.labels[p];
         assert_eq!(label(560), 2, "B's pixels are A's");
-        assert_eq!(label(595), CONTESTED, "a pixel A and D share is neither's");
+        assert_eq!(
+            label(595),
+            2,
+            "a pixel A and D share is A's, the better one"
+        );
         assert_eq!(label(620), 3);
         assert_eq!(label(850), 4);
         assert_eq!(label(0), 0);
-        // Above 1 nothing is a duplicate, and every shared pixel is contested.
+        // Above 1 nothing is a duplicate, and a shared pixel still goes to the better one.
         let mut all = FusedEstimator::new(FusedConfig {
             max_mask_overlap: 1.5,
             ..FusedConfig::default()
         });
         assert_eq!(all.label_pixels(&instances, 1000), [false; 4]);
-        assert_eq!(all.labels[560], CONTESTED);
-        assert_eq!(all.labels[520], 2);
-        assert_eq!(all.labels[595], CONTESTED);
+        assert_eq!(all.labels[560], 2);
+        assert_eq!(all.labels[595], 2);
+        assert_eq!(all.labels[620], 3);
     }
 
     #[test]
