@@ -256,8 +256,8 @@ const SILHOUETTES: usize = 40;
 /// frame: a neighbour that hides one half's edge, a mask that stops short or bleeds at one
 /// end. On the dense pile the median over 40 frames missed the true taper by up to 0.01 with
 /// the oracle segmenter (two of five logs of the wrong sign or about zero) and by 0.008 with
-/// the ONNX model (docs/evaluation.md), while its spread over the frames gave a standard
-/// error of 0.0005.
+/// the ONNX model (docs/evaluation.md), while the spread over the frames alone made such a
+/// median look certain (`taper_p_wrong` 0.00).
 const SILHOUETTE_TAPER_SYSTEMATIC: f64 = 0.002;
 /// Grip estimates a track keeps for their scatter.
 const GRIP_HISTORY: usize = 10;
