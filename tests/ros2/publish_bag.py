@@ -22,6 +22,7 @@ import json
 import os
 import struct
 import sys
+import threading
 import time
 
 import zenoh
@@ -83,6 +84,8 @@ def main():
             "geometry_msgs/msg/PoseStamped"
         ]
 
+        out_lock = threading.Lock()
+
         def on_sample(sample):
             key = str(sample.key_expr)
             data = bytes(sample.payload.to_bytes())
@@ -105,7 +108,11 @@ def main():
                 }
             except Exception as e:  # a malformed message is a test failure, reported as such
                 line = {"key": key, "error": repr(e)}
-            print(json.dumps(line), flush=True)
+            # Zenoh calls the two subscribers' callbacks on its own threads, and print() writes
+            # the text and its newline apart: one write per line, under a lock, keeps lines whole.
+            with out_lock:
+                sys.stdout.write(json.dumps(line) + "\n")
+                sys.stdout.flush()
 
         for topic in ["candidates", "grip"]:
             key = f"{args.domain}/loggrip/{args.listen_machine}/{topic}/**"
