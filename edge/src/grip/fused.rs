@@ -614,7 +614,8 @@ pub struct FusedEstimator {
     /// The last modelled estimate of each track seen in the last frames, with the frame and
     /// whether it was seasoned (bundle partners and obstacles; ordered, so runs repeat).
     recent: BTreeMap<TrackId, (u64, GripEstimate, bool)>,
-    /// Per pixel, 1 + the index of the instance whose mask covers it (0: none; overlaps: the last).
+    /// Per pixel, 1 + the index of the instance whose mask covers it (0: none; overlaps: the
+    /// best-scored; see [`Self::label_pixels`]).
     labels: Vec<u16>,
 }
 
@@ -883,7 +884,7 @@ struct FrameContext<'a, 'i> {
     /// Per instance: whether it duplicates better-scored ones (see
     /// [`FusedConfig::max_mask_overlap`]).
     duplicates: &'a [bool],
-    /// Per pixel, 1 + the index of the instance whose mask covers it.
+    /// Per pixel, 1 + the index of the best-scored kept instance whose mask covers it.
     labels: &'a [u16],
     samples: &'a GroundSamples,
     global: Option<GroundPlane>,
