@@ -8,9 +8,10 @@ use indicatif::ProgressBar;
 use loggrip_common::graspable::Grapple;
 use loggrip_edge::eval::cli::{EvalArgs, evaluate_args};
 use loggrip_edge::eval::pipeline::{EstimateLine, EvalConfig, EvalError, EvalHooks, evaluate};
-use loggrip_edge::eval::report::MethodReport;
+use loggrip_edge::eval::report::{MethodReport, WithinSigma};
 use loggrip_edge::eval::{ErrorAccumulator, estimate_error, methods, true_grips};
 use loggrip_edge::frame::{CameraIntrinsics, Frame, Instance, LogTruth, SegmentError, Segmenter};
+use loggrip_edge::grip::fused::FusedConfig;
 use loggrip_edge::grip::{SelectionConfig, synthetic};
 use loggrip_edge::sim::{FrameSource, SourceError, SourceOptions, open_source};
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
@@ -209,6 +210,11 @@ fn estimate_lines_recompute_the_figures() {
         assert!((s.graspable_pct - a.graspable_pct).abs() < 1e-9);
 
         check_machine_frame_figures(name, report, &proposed);
+        if name == "fused" {
+            check_proposable_figures(report, &lines);
+        } else {
+            assert!(report.proposable_within_one_sigma.is_none());
+        }
     }
 }
 
@@ -232,31 +238,64 @@ fn check_machine_frame_figures(name: &str, report: &MethodReport, proposed: &[&E
     );
     match &report.within_one_sigma {
         None => assert_eq!(name, "paper", "only the paper method reports no sigma"),
-        Some(c) => {
-            assert_eq!(c.estimates as usize, proposed.len());
-            // Sigma order: radial, axial, vertical; error order: axial, radial, vertical.
-            let pairs = |axis: usize| {
-                let error_axis = [1, 0, 2][axis];
-                proposed
-                    .iter()
-                    .zip(&machine)
-                    .map(move |(l, e)| (e[error_axis], l.sigma.expect("sigma")[axis]))
-            };
-            for axis in 0..3 {
-                let n = proposed.len() as f64;
-                let within = pairs(axis).filter(|(e, s)| e.abs() <= *s).count() as f64;
-                let within_two = pairs(axis).filter(|(e, s)| e.abs() <= 2.0 * s).count() as f64;
-                let z_rms = (pairs(axis).map(|(e, s)| (e / s).powi(2)).sum::<f64>() / n).sqrt();
-                let pct = [c.radial_pct, c.axial_pct, c.vertical_pct][axis];
-                assert!(
-                    (100.0 * within / n - pct).abs() < 1e-9,
-                    "{name} axis {axis}"
-                );
-                assert!((100.0 * within_two / n - c.within_two_pct[axis]).abs() < 1e-9);
-                assert!((z_rms - c.z_rms[axis]).abs() < 1e-9, "{name} axis {axis}");
-                assert!(c.within_two_pct[axis] >= pct && c.z_rms[axis] > 0.0);
-            }
-        }
+        Some(c) => check_calibration(name, c, proposed),
+    }
+}
+
+/// The lines' machine-frame errors and sigmas give `c`.
+fn check_calibration(name: &str, c: &WithinSigma, lines: &[&EstimateLine]) {
+    assert_eq!(c.estimates as usize, lines.len(), "{name}");
+    // Sigma order: radial, axial, vertical; error order: axial, radial, vertical.
+    let pairs = |axis: usize| {
+        let error_axis = [1, 0, 2][axis];
+        lines.iter().map(move |l| {
+            let e = l.machine_error.expect("the simulator knows the true pose");
+            (e[error_axis], l.sigma.expect("sigma")[axis])
+        })
+    };
+    let n = lines.len() as f64;
+    for axis in 0..3 {
+        let within = pairs(axis).filter(|(e, s)| e.abs() <= *s).count() as f64;
+        let within_two = pairs(axis).filter(|(e, s)| e.abs() <= 2.0 * s).count() as f64;
+        let z_rms = (pairs(axis).map(|(e, s)| (e / s).powi(2)).sum::<f64>() / n).sqrt();
+        let pct = [c.radial_pct, c.axial_pct, c.vertical_pct][axis];
+        assert!(
+            (100.0 * within / n - pct).abs() < 1e-9,
+            "{name} axis {axis}"
+        );
+        assert!((100.0 * within_two / n - c.within_two_pct[axis]).abs() < 1e-9);
+        assert!((z_rms - c.z_rms[axis]).abs() < 1e-9, "{name} axis {axis}");
+        assert!(c.within_two_pct[axis] >= pct && c.z_rms[axis] > 0.0);
+    }
+}
+
+/// The fused method's proposable candidates (scored, sure enough to propose) are the ones its
+/// second calibration figure counts, and each names where its model's ends lie.
+fn check_proposable_figures(report: &MethodReport, lines: &[EstimateLine]) {
+    let config = FusedConfig::default();
+    let proposable: Vec<&EstimateLine> = lines
+        .iter()
+        .filter(|l| l.method == "fused" && l.error.is_some())
+        .filter(|l| {
+            l.grasp_probability
+                .is_some_and(|p| p >= config.min_grasp_probability)
+                && l.sigma
+                    .is_some_and(|s| s.iter().zip(config.max_sigma_m).all(|(s, m)| *s <= m))
+        })
+        .collect();
+    assert!(
+        proposable.len() as u64 >= report.frames_with_proposal,
+        "every proposal is proposable"
+    );
+    let c = report
+        .proposable_within_one_sigma
+        .as_ref()
+        .expect("the fused method reports the proposable candidates' calibration");
+    check_calibration("fused proposable", c, &proposable);
+    for l in &proposable {
+        let [at_small, at_large] = l.machine_end_error_m.expect("a modelled log's end errors");
+        assert!(at_small.is_finite() && at_large.is_finite());
+        assert!(l.large_end_wrong.is_some() && l.range_m > 0.0);
     }
 }
 

@@ -162,6 +162,47 @@ pub fn estimate_error(
     })
 }
 
+/// How far a whole-log model's ends lie from the true log's, along the true axis (small to
+/// large end; m): each true end against the model end nearer to it, so a model whose large end
+/// is the wrong one is still scored on where its ends are.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EndErrors {
+    /// The model end nearer the true small end, minus the true small end.
+    pub at_small_m: f64,
+    /// The model end nearer the true large end, minus the true large end.
+    pub at_large_m: f64,
+    /// The model's large end is the true small one.
+    pub large_end_wrong: bool,
+}
+
+/// The errors of a model with ends `small_end` and `large_end` against `truth`'s; `None` when
+/// an end is not finite.
+pub fn end_errors(
+    small_end: &Point3<f64>,
+    large_end: &Point3<f64>,
+    truth: &TruthGrip,
+) -> Option<EndErrors> {
+    let finite = |p: &Point3<f64>| p.coords.iter().all(|c| c.is_finite());
+    if !(finite(small_end) && finite(large_end)) {
+        return None;
+    }
+    let (true_small, true_large) = (&truth.frustum.small_end, &truth.frustum.large_end);
+    let straight = (small_end - true_small).norm() + (large_end - true_large).norm();
+    let swapped = (small_end - true_large).norm() + (large_end - true_small).norm();
+    let large_end_wrong = swapped < straight;
+    let (at_small, at_large) = if large_end_wrong {
+        (large_end, small_end)
+    } else {
+        (small_end, large_end)
+    };
+    let along = |p: &Point3<f64>, truth_end: &Point3<f64>| (p - truth_end).dot(&truth.frame.axial);
+    Some(EndErrors {
+        at_small_m: along(at_small, true_small),
+        at_large_m: along(at_large, true_large),
+        large_end_wrong,
+    })
+}
+
 /// An experiment's summary.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct ErrorSummary {
@@ -237,6 +278,38 @@ impl ErrorAccumulator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn end_errors_pair_each_true_end_with_the_nearer_model_end() {
+        let log = LogTruth {
+            id: 3,
+            small_end: Point3::new(0.0, 0.0, 0.15),
+            large_end: Point3::new(4.0, 0.0, 0.15),
+            small_diameter_m: 0.2,
+            large_diameter_m: 0.3,
+        };
+        let truths = true_grips(&[log]);
+        let truth = &truths[0];
+        // 5 cm short at the small end, 3 cm long at the large end.
+        let e = end_errors(
+            &Point3::new(0.05, 0.02, 0.15),
+            &Point3::new(4.03, 0.0, 0.15),
+            truth,
+        )
+        .expect("finite");
+        assert!((e.at_small_m - 0.05).abs() < 1e-12 && (e.at_large_m - 0.03).abs() < 1e-12);
+        assert!(!e.large_end_wrong);
+        // The same ends with the large one taken for the small one.
+        let e = end_errors(
+            &Point3::new(4.03, 0.0, 0.15),
+            &Point3::new(0.05, 0.02, 0.15),
+            truth,
+        )
+        .expect("finite");
+        assert!((e.at_small_m - 0.05).abs() < 1e-12 && (e.at_large_m - 0.03).abs() < 1e-12);
+        assert!(e.large_end_wrong);
+        assert!(end_errors(&Point3::new(f64::NAN, 0.0, 0.0), &log.large_end, truth).is_none());
+    }
 
     fn log(id: u16, y: f64) -> LogTruth {
         LogTruth {

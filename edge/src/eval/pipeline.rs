@@ -19,12 +19,13 @@ use std::time::Instant;
 
 use indicatif::ProgressBar;
 use loggrip_common::graspable::{Grapple, GraspClass};
+use nalgebra::Point3;
 
 use super::report::{
     AccuracyReport, BundleReport, EvalReport, HookReport, MethodReport, StageMs, StageTimes,
     WithinSigma, percentile_stat,
 };
-use super::{ErrorAccumulator, TruthGrip, estimate_error, true_grips};
+use super::{ErrorAccumulator, EstimateError, TruthGrip, end_errors, estimate_error, true_grips};
 use crate::frame::{Frame, Instance, LogTruth, Segmenter};
 use crate::grip::{GripEstimate, GripEstimator, SkipCounts, estimate_frame};
 use crate::sim::FrameSource;
@@ -95,6 +96,9 @@ pub struct EstimateLine {
     pub grip_axis: Option<[f64; 3]>,
     /// Unit log axis.
     pub axis: [f64; 3],
+    /// Distance of the surface grip point from the camera (m).
+    #[serde(default)]
+    pub range_m: f64,
     /// One-sigma uncertainty (radial, axial, vertical; m), when the method reports it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma: Option<[f64; 3]>,
@@ -120,6 +124,15 @@ pub struct EstimateLine {
     /// source knows the true pose.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub machine_error: Option<[f64; 3]>,
+    /// Where the whole-log model's ends lie, in the machine frame, against the ends of the
+    /// true log `machine_error` is measured against: along its axis, at its small and its large
+    /// end, each against the model end nearer to it (m; see [`super::end_errors`]), when the
+    /// method models the whole log.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub machine_end_error_m: Option<[f64; 2]>,
+    /// The whole-log model takes the true small end for the large one (same condition).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub large_end_wrong: Option<bool>,
 }
 
 impl EstimateLine {
@@ -135,6 +148,7 @@ impl EstimateLine {
             grip_surface: [p.x, p.y, p.z],
             grip_axis: e.axis_point_in_world.map(|q| [q.x, q.y, q.z]),
             axis: [a.x, a.y, a.z],
+            range_m: e.range_m,
             sigma: e.sigma_m,
             grasp_probability: e.grasp_probability,
             ends_seen: e.log_model.map(|m| m.ends_seen),
@@ -142,7 +156,34 @@ impl EstimateLine {
             true_log: None,
             axis_error_rad: None,
             machine_error: None,
+            machine_end_error_m: None,
+            large_end_wrong: None,
         }
+    }
+}
+
+impl EstimateLine {
+    /// The line with its estimate's errors: `error` (world frame), `machine_error` and the
+    /// whole-log model's ends taken into the machine frame, `model_in_machine` ([small, large]),
+    /// scored against the true log of `machine_error`.
+    fn with_errors(
+        mut self,
+        error: Option<&EstimateError>,
+        machine_error: Option<&EstimateError>,
+        model_in_machine: Option<[Point3<f64>; 2]>,
+        truths: &[TruthGrip],
+    ) -> Self {
+        self.error = error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
+        self.true_log = error.map(|x| x.log_id);
+        self.axis_error_rad = error.map(|x| [x.roll_rad, x.yaw_rad]);
+        self.machine_error = machine_error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
+        let truth = machine_error.and_then(|m| truths.iter().find(|t| t.log_id == m.log_id));
+        let ends = model_in_machine
+            .zip(truth)
+            .and_then(|([small, large], truth)| end_errors(&small, &large, truth));
+        self.machine_end_error_m = ends.map(|x| [x.at_small_m, x.at_large_m]);
+        self.large_end_wrong = ends.map(|x| x.large_end_wrong);
+        self
     }
 }
 
@@ -164,18 +205,54 @@ pub mod skip {
     pub const UNSCORED_PROPOSAL: &str = "unscored_proposal";
 }
 
+/// Errors against reported sigmas, per axis (radial, axial, vertical).
+#[derive(Clone, Copy, Debug, Default)]
+struct SigmaCheck {
+    estimates: u64,
+    within_one: [u64; 3],
+    within_two: [u64; 3],
+    /// Sums of (error / sigma)^2.
+    z_squared: [f64; 3],
+}
+
+impl SigmaCheck {
+    fn add(&mut self, error: &EstimateError, sigma_m: [f64; 3]) {
+        self.estimates += 1;
+        let errors = [error.radial_m, error.axial_m, error.vertical_m];
+        for (axis, (err, s)) in errors.into_iter().zip(sigma_m).enumerate() {
+            self.within_one[axis] += u64::from(err.abs() <= s);
+            self.within_two[axis] += u64::from(err.abs() <= 2.0 * s);
+            if s > 0.0 {
+                self.z_squared[axis] += (err / s).powi(2);
+            }
+        }
+    }
+
+    fn report(&self) -> Option<WithinSigma> {
+        (self.estimates > 0).then(|| {
+            let n = self.estimates as f64;
+            let pct = |k: u64| 100.0 * k as f64 / n;
+            WithinSigma {
+                estimates: self.estimates,
+                radial_pct: pct(self.within_one[0]),
+                axial_pct: pct(self.within_one[1]),
+                vertical_pct: pct(self.within_one[2]),
+                within_two_pct: self.within_two.map(pct),
+                z_rms: self.z_squared.map(|sum| (sum / n).sqrt()),
+            }
+        })
+    }
+}
+
 struct MethodState {
     estimator: Box<dyn GripEstimator + Send>,
     proposals: ErrorAccumulator,
     /// The proposals in the machine's frame (SLAM drift removed, see [`MethodReport::machine_frame`]).
     proposals_machine: ErrorAccumulator,
-    /// Proposals with a reported sigma, and how many errors fell within one sigma per axis
-    /// (radial, axial, vertical).
-    sigma_checked: u64,
-    within_sigma: [u64; 3],
-    within_two_sigma: [u64; 3],
-    /// Sums of (error / sigma)^2 per axis.
-    z_squared: [f64; 3],
+    /// The proposals' errors (machine frame) against their reported sigmas.
+    sigma_proposals: SigmaCheck,
+    /// The same for every candidate the method would propose, in every frame.
+    sigma_proposable: SigmaCheck,
     candidates: ErrorAccumulator,
     grip_ms: Vec<f64>,
     skips: SkipCounts,
@@ -195,10 +272,8 @@ impl MethodState {
             estimator,
             proposals: ErrorAccumulator::default(),
             proposals_machine: ErrorAccumulator::default(),
-            sigma_checked: 0,
-            within_sigma: [0; 3],
-            within_two_sigma: [0; 3],
-            z_squared: [0.0; 3],
+            sigma_proposals: SigmaCheck::default(),
+            sigma_proposable: SigmaCheck::default(),
             candidates: ErrorAccumulator::default(),
             grip_ms: Vec::new(),
             skips: SkipCounts::default(),
@@ -247,8 +322,10 @@ impl MethodState {
             } else {
                 None
             };
-            // Needed for a proposal's score and for the estimate lines only.
-            let wanted = proposed || (scored && hooks.estimates.is_some());
+            // Needed for a proposal's score, the calibration of the proposable candidates' sigmas
+            // and the estimate lines.
+            let proposable = e.candidate && e.sigma_m.is_some() && self.estimator.proposable(e);
+            let wanted = proposed || proposable || (scored && hooks.estimates.is_some());
             let machine_error = match &true_from_slam {
                 Some(correction) if wanted => estimate_error(
                     &(correction * e.grip_point_in_world),
@@ -259,11 +336,17 @@ impl MethodState {
                 _ => None,
             };
             if let Some(sink) = hooks.estimates.as_mut() {
-                let mut line = EstimateLine::new(frame, self.estimator.name(), e, proposed);
-                line.error = error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
-                line.true_log = error.map(|x| x.log_id);
-                line.axis_error_rad = error.map(|x| [x.roll_rad, x.yaw_rad]);
-                line.machine_error = machine_error.map(|x| [x.axial_m, x.radial_m, x.vertical_m]);
+                let model_in_machine = true_from_slam
+                    .as_ref()
+                    .zip(e.log_model.as_ref())
+                    .map(|(c, m)| [c * m.small_end, c * m.large_end]);
+                let line = EstimateLine::new(frame, self.estimator.name(), e, proposed)
+                    .with_errors(
+                        error.as_ref(),
+                        machine_error.as_ref(),
+                        model_in_machine,
+                        truths,
+                    );
                 write_line(&mut **sink, &line)?;
             }
             if !scored {
@@ -271,6 +354,9 @@ impl MethodState {
             }
             if let Some(error) = &error {
                 self.candidates.add(error);
+            }
+            if proposable && let (Some(machine), Some(sigma)) = (&machine_error, e.sigma_m) {
+                self.sigma_proposable.add(machine, sigma);
             }
             if proposed {
                 self.frames_with_proposal += 1;
@@ -281,15 +367,7 @@ impl MethodState {
                 if let Some(machine) = &machine_error {
                     self.proposals_machine.add(machine);
                     if let Some(sigma) = e.sigma_m {
-                        self.sigma_checked += 1;
-                        let errs = [machine.radial_m, machine.axial_m, machine.vertical_m];
-                        for (axis, (err, s)) in errs.into_iter().zip(sigma).enumerate() {
-                            self.within_sigma[axis] += u64::from(err.abs() <= s);
-                            self.within_two_sigma[axis] += u64::from(err.abs() <= 2.0 * s);
-                            if s > 0.0 {
-                                self.z_squared[axis] += (err / s).powi(2);
-                            }
-                        }
+                        self.sigma_proposals.add(machine, sigma);
                     }
                 }
             }
@@ -297,26 +375,8 @@ impl MethodState {
         self.any_bundles |= !out.bundles.is_empty();
         let bundle = out.proposed_bundle.and_then(|b| out.bundles.get(b));
         if let Some(b) = bundle
-            && let Some(target) =
-                GripTarget::from_estimate(b.grip_point_in_world, b.axis_in_world.into_inner())
+            && let Some(target) = self.score_bundle(b, truths, true_from_slam.as_ref())
         {
-            self.bundles_proposed += 1;
-            self.bundle_logs += b.track_ids.len() as u64;
-            let held = |t: &GripTarget| {
-                truths
-                    .iter()
-                    .filter(|g| crane::frustum_held(t, &g.frustum))
-                    .count()
-            };
-            self.bundles_held[0] += u64::from(held(&target) >= b.track_ids.len());
-            if let Some(correction) = &true_from_slam
-                && let Some(machine) = GripTarget::from_estimate(
-                    correction * b.grip_point_in_world,
-                    correction * b.axis_in_world.into_inner(),
-                )
-            {
-                self.bundles_held[1] += u64::from(held(&machine) >= b.track_ids.len());
-            }
             return Ok(Some((target, b.track_ids.clone())));
         }
         Ok(out.proposal().and_then(|e| {
@@ -326,6 +386,37 @@ impl MethodState {
                 GripTarget::from_estimate(e.grip_point_in_world, e.axis_in_world.into_inner())?;
             graspable.then(|| (target, e.track_id.into_iter().collect()))
         }))
+    }
+
+    /// Counts a proposed bundle and whether its placement holds every member (world frame, and
+    /// the machine's with `true_from_slam`); returns its grip, `None` when it has no grapple
+    /// pose.
+    fn score_bundle(
+        &mut self,
+        b: &crate::grip::bundle::BundleEstimate,
+        truths: &[TruthGrip],
+        true_from_slam: Option<&nalgebra::Isometry3<f64>>,
+    ) -> Option<GripTarget> {
+        let target =
+            GripTarget::from_estimate(b.grip_point_in_world, b.axis_in_world.into_inner())?;
+        self.bundles_proposed += 1;
+        self.bundle_logs += b.track_ids.len() as u64;
+        let held = |t: &GripTarget| {
+            truths
+                .iter()
+                .filter(|g| crane::frustum_held(t, &g.frustum))
+                .count()
+        };
+        self.bundles_held[0] += u64::from(held(&target) >= b.track_ids.len());
+        if let Some(correction) = true_from_slam
+            && let Some(machine) = GripTarget::from_estimate(
+                correction * b.grip_point_in_world,
+                correction * b.axis_in_world.into_inner(),
+            )
+        {
+            self.bundles_held[1] += u64::from(held(&machine) >= b.track_ids.len());
+        }
+        Some(target)
     }
 
     fn into_report(
@@ -352,19 +443,8 @@ impl MethodState {
             skips,
             all_candidates: AccuracyReport::from(&self.candidates.summary()),
             machine_frame: AccuracyReport::from(&self.proposals_machine.summary()),
-            within_one_sigma: (self.sigma_checked > 0).then(|| {
-                let pct = |n: u64| 100.0 * n as f64 / self.sigma_checked as f64;
-                WithinSigma {
-                    estimates: self.sigma_checked,
-                    radial_pct: pct(self.within_sigma[0]),
-                    axial_pct: pct(self.within_sigma[1]),
-                    vertical_pct: pct(self.within_sigma[2]),
-                    within_two_pct: self.within_two_sigma.map(pct),
-                    z_rms: self
-                        .z_squared
-                        .map(|sum| (sum / self.sigma_checked as f64).sqrt()),
-                }
-            }),
+            within_one_sigma: self.sigma_proposals.report(),
+            proposable_within_one_sigma: self.sigma_proposable.report(),
             bundles: self.any_bundles.then(|| {
                 let n = self.bundles_proposed.max(1) as f64;
                 BundleReport {

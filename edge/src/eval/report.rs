@@ -12,7 +12,8 @@
 //!                        "skips"* {reason: count},
 //!                        "all_candidates"* {estimates, rmse_m, rmse_rad, ...},
 //!                        "machine_frame"* {same keys}, "within_one_sigma"* {estimates,
-//!                        radial_pct, axial_pct, vertical_pct, within_two_pct [3], z_rms [3]}
+//!                        radial_pct, axial_pct, vertical_pct, within_two_pct [3], z_rms [3]},
+//!                        "proposable_within_one_sigma"* {same keys}
 //!                        (methods with a sigma only)}}}
 //! ```
 //!
@@ -131,6 +132,11 @@ pub struct MethodReport {
     /// within one reported sigma, per axis (about 68 % when the sigmas are calibrated).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_one_sigma: Option<WithinSigma>,
+    /// The same for every candidate the method would have proposed (its grasp probability and
+    /// sigmas pass its thresholds), in every frame: the proposals dwell on the nearest log,
+    /// these cover every log the method was sure enough of.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proposable_within_one_sigma: Option<WithinSigma>,
     /// For a method that proposes bundle grips: how many, how big, how many would hold.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bundles: Option<BundleReport>,
@@ -448,23 +454,29 @@ impl EvalReport {
                 a.graspable_pct,
                 a.on_border_pct
             );
-            if let Some(c) = &m.within_one_sigma {
-                let _ = writeln!(
-                    out,
-                    "{name}, errors within one reported sigma (machine frame, {} proposals): \
-                     radial {:.1} %, axial {:.1} %, vertical {:.1} %; within two: {:.1} / {:.1} \
-                     / {:.1} %; RMS of error / sigma: {:.2} / {:.2} / {:.2}",
-                    c.estimates,
-                    c.radial_pct,
-                    c.axial_pct,
-                    c.vertical_pct,
-                    c.within_two_pct[0],
-                    c.within_two_pct[1],
-                    c.within_two_pct[2],
-                    c.z_rms[0],
-                    c.z_rms[1],
-                    c.z_rms[2]
-                );
+            let checks = [
+                ("proposals", &m.within_one_sigma),
+                ("proposable candidates", &m.proposable_within_one_sigma),
+            ];
+            for (what, check) in checks {
+                if let Some(c) = check {
+                    let _ = writeln!(
+                        out,
+                        "{name}, errors within one reported sigma (machine frame, {} {what}): \
+                         radial {:.1} %, axial {:.1} %, vertical {:.1} %; within two: {:.1} / \
+                         {:.1} / {:.1} %; RMS of error / sigma: {:.2} / {:.2} / {:.2}",
+                        c.estimates,
+                        c.radial_pct,
+                        c.axial_pct,
+                        c.vertical_pct,
+                        c.within_two_pct[0],
+                        c.within_two_pct[1],
+                        c.within_two_pct[2],
+                        c.z_rms[0],
+                        c.z_rms[1],
+                        c.z_rms[2]
+                    );
+                }
             }
             if let Some(b) = &m.bundles {
                 let _ = writeln!(
