@@ -121,6 +121,10 @@ pub struct FusedConfig {
     /// Threads the logs of a frame are estimated on (0: the machine's cores). The estimates
     /// are the same on any number.
     pub threads: usize,
+    /// The depth camera's one-sigma depth error at 1 m (m); a stereo camera's grows with the
+    /// square of the range (`ZED2i` datasheet: under 1 % up to 3 m, 0.0031). The uncertainty of
+    /// a far log's grip grows with it.
+    pub depth_sigma_at_1m_m: f64,
 }
 
 impl Default for FusedConfig {
@@ -154,6 +158,7 @@ impl Default for FusedConfig {
             max_mask_overlap: 0.6,
             bundles: Some(BundleConfig::default()),
             threads: 0,
+            depth_sigma_at_1m_m: 0.0031,
         }
     }
 }
@@ -184,14 +189,30 @@ impl LogModel {
 
 /// Uncertainty every estimate has across the log (radial, vertical; m): pose jitter, the voxel
 /// grid and model error for a log resting on the ground (the contact prior holds the axis
-/// height, so vertical is the better known)...
-const SIGMA_FLOOR_M: [f64; 2] = [0.025, 0.01];
+/// height, so vertical is the better known; radially the depth noise adds
+/// [`RADIAL_DEPTH_SHARE`])...
+const SIGMA_FLOOR_M: [f64; 2] = [0.015, 0.01];
 /// ... and for a log resting on other logs or on nothing seen: a one-sided surface fit leaves
 /// radius and axis depth coupled, which the covariance of the fit alone underrates (measured on
 /// the dense pile's second layer, docs/evaluation.md).
 const SIGMA_FLOOR_UNSUPPORTED_M: f64 = 0.08;
-/// Uncertainty of an observed end along the axis (m).
-const SIGMA_END_M: f64 = 0.1;
+/// Uncertainty of an observed end along the axis (m) near the camera...
+const SIGMA_END_M: f64 = 0.03;
+/// ... and the part that grows with the depth noise at the grip's range, as a share of one
+/// pixel's depth sigma there (`FusedConfig::depth_sigma_at_1m_m`): the end is a quantile of
+/// noisy voxels, and seen end-on the noise lies along the axis.
+///
+/// This share, [`RADIAL_DEPTH_SHARE`] and the floors were chosen on calibration worlds that
+/// the evaluation does not score (`--seed 1` of sparse and unorganized, seeds 1-3 of dense):
+/// over the candidates sure enough to be proposed, the seen ends' errors grew from 2 cm at
+/// 4-5 m to 5-6 cm at 6-7 m, and 15-22 cm at 7-8 m where the sparse row's large ends are seen
+/// end-on; the radial errors from 2.6 cm at 4-5 m to 8-10 cm at 8-14 m, while the sigmas
+/// stayed at the 2.5 cm floor (docs/evaluation.md, "Calibration").
+const END_DEPTH_SHARE: f64 = 0.5;
+/// The part of the radial uncertainty that grows with the depth noise, likewise: a one-sided
+/// surface fit couples the axis's depth with the radius, and the stereo error that a block of
+/// pixels shares does not average out over a frame.
+const RADIAL_DEPTH_SHARE: f64 = 0.2;
 /// Spread of real log lengths around the nominal one (m).
 const SIGMA_LENGTH_M: f64 = 0.05;
 /// How far beyond an end (m) the background must be seen.
@@ -1206,6 +1227,7 @@ fn estimate_instance(
         &fit,
         taper_p_wrong,
         model.recent_grips_in_world.make_contiguous(),
+        &ctx.camera_in_world,
         &config,
     ) else {
         out.skips.add(SkipReason::DegenerateShape);
@@ -1471,6 +1493,7 @@ fn grip_of(
     fit: &ConeFit,
     taper_p_wrong: f64,
     earlier_grips_in_world: &[Point3<f64>],
+    camera_in_world: &Point3<f64>,
     config: &FusedConfig,
 ) -> Option<Grip> {
     let along = whole.large_end - whole.small_end;
@@ -1487,14 +1510,22 @@ fn grip_of(
     // goes to the mean of the two, (1 - 2p) times the offset from the middle, and the mean
     // square of the error along the axis is 4 p (1 - p) times its square: a log whose large
     // end is an even chance is gripped at its middle, as uncertain as the offset.
+    // The nominal taper's size is a mean: a log that tapers one sigma more or less has its
+    // centre of gravity `offset_sigma` farther from or nearer to the middle.
     let offset = (from_small - 0.5 * length).abs();
-    let nominal_offset = config.nominal_taper.map_or(offset, |[size, _]| {
-        let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
-        nominal_centre_of_gravity_offset_m(length, mean_radius, size)
-    });
+    let mean_radius = 0.5 * (whole.small_radius_m + whole.large_radius_m);
+    let (nominal_offset, offset_sigma) =
+        config.nominal_taper.map_or((offset, 0.0), |[size, sd]| {
+            let at = |taper: f64| nominal_centre_of_gravity_offset_m(length, mean_radius, taper);
+            (
+                at(size),
+                0.5 * (at(size + sd) - at((size - sd).max(0.0))).abs(),
+            )
+        });
     let p = taper_p_wrong.clamp(0.0, 1.0);
     let s_cog = s_small + sign * (0.5 * length + (1.0 - 2.0 * p) * nominal_offset);
-    let flip_var = 4.0 * p * (1.0 - p) * nominal_offset.powi(2);
+    let flip_var = 4.0 * p * (1.0 - p) * nominal_offset.powi(2)
+        + (1.0 - 2.0 * p).powi(2) * offset_sigma.powi(2);
     // The grip point as a function of the fit's parameters, for the uncertainty.
     let grip_at = |delta: &Vector6<f64>| -> Option<Point3<f64>> {
         let (c, d, r0, k) = fit.perturbed(delta);
@@ -1518,11 +1549,11 @@ fn grip_of(
     let radial = WORLD_UP.cross(&axial).try_normalize(1e-6)?;
     let vertical = axial.cross(&radial);
     let var = |v: &Vector3<f64>| (v.transpose() * cov * v)[(0, 0)].max(0.0);
+    let depth_sigma = config.depth_sigma_at_1m_m * (point - camera_in_world).norm_squared();
+    let seen_end = SIGMA_END_M.hypot(END_DEPTH_SHARE * depth_sigma);
     let end_sigma = match whole.ends_seen {
-        [true, true] => SIGMA_END_M / 2.0_f64.sqrt(),
-        [true, false] | [false, true] => {
-            (SIGMA_END_M * SIGMA_END_M + SIGMA_LENGTH_M * SIGMA_LENGTH_M).sqrt() / 2.0
-        }
+        [true, true] => seen_end / 2.0_f64.sqrt(),
+        [true, false] | [false, true] => seen_end.hypot(SIGMA_LENGTH_M) / 2.0,
         // Neither end: the centre of gravity is somewhere in the unseen part.
         [false, false] => {
             let missing = config
@@ -1536,6 +1567,7 @@ fn grip_of(
     } else {
         [SIGMA_FLOOR_UNSUPPORTED_M; 2]
     };
+    let floor_r = floor_r.hypot(RADIAL_DEPTH_SHARE * depth_sigma);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
     // At least as uncertain as the recent grips wander.
     let sigma_m = [
@@ -2114,17 +2146,34 @@ mod tests {
         // A 4 m log of radius 0.12 m, both ends seen, its fit's taper about zero.
         let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.0005);
         let config = FusedConfig::default();
+        let camera = Point3::new(1.0, -3.0, 2.0);
         let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
         // A nominal log (0.007 a metre) has its centre of gravity 10-20 cm off the middle.
         let offset = nominal_centre_of_gravity_offset_m(4.0, 0.12, 0.007);
         assert!(offset > 0.1 && offset < 0.2, "{offset}");
-        // The silhouettes' sign, certain: the seen ends' 7 cm decide the axial sigma.
+        // The silhouettes' sign, certain: the seen ends and the taper's spread around the
+        // nominal one decide the axial sigma.
         let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
-        let sure = grip_of(&known, &fit, 0.0, &[], &config).unwrap();
-        assert!(sure.sigma_m[1] < 0.08, "{:?}", sure.sigma_m);
+        let sure = grip_of(&known, &fit, 0.0, &[], &camera, &config).unwrap();
+        assert!(sure.sigma_m[1] < 0.06, "{:?}", sure.sigma_m);
+        // Seen from 12 m instead of 5 m, the depth noise makes the ends and the axis's depth
+        // more uncertain.
+        let far = grip_of(
+            &known,
+            &fit,
+            0.0,
+            &[],
+            &Point3::new(1.0, -10.0, 2.0),
+            &config,
+        )
+        .unwrap();
+        // (The fit has no ground contact: 8 cm across at any range, 12 cm from 12 m.)
+        assert!(far.sigma_m[1] > sure.sigma_m[1] + 0.02, "{:?}", far.sigma_m);
+        let (far, near) = (far.sigma_m, sure.sigma_m);
+        assert!(far[0] > 0.11 && near[0] < 0.085, "{far:?} {near:?}");
         // No sign: the model about the middle, the truth a nominal offset to either side.
         let flat = whole_log(&fit, &seen, &config, None).unwrap();
-        let unsure = grip_of(&flat, &fit, 0.5, &[], &config).unwrap();
+        let unsure = grip_of(&flat, &fit, 0.5, &[], &camera, &config).unwrap();
         assert!(unsure.sigma_m[1] >= offset, "{:?}", unsure.sigma_m);
         // Over the proposal's limit (10 cm): such a log waits until its large end is known.
         assert!(
