@@ -205,9 +205,9 @@ const SIGMA_END_M: f64 = 0.03;
 /// This share, [`RADIAL_DEPTH_SHARE`] and the floors were chosen on calibration worlds that
 /// the evaluation does not score (`--seed 1` of sparse and unorganized, seeds 1-3 of dense):
 /// over the candidates sure enough to be proposed, the seen ends' errors grew from 2 cm at
-/// 4-5 m to 5-6 cm at 6-7 m, and 15-22 cm at 7-8 m where the sparse row's large ends are seen
-/// end-on; the radial errors from 2.6 cm at 4-5 m to 8-10 cm at 8-14 m, while the sigmas
-/// stayed at the 2.5 cm floor (docs/evaluation.md, "Calibration").
+/// 4-5 m to 5-6 cm at 6-7 m, and to 15-17 cm on average at 7-8 m, where the sparse row's large
+/// ends are seen end-on; the radial errors from 2.6 cm at 4-5 m to 8-10 cm at 8-14 m, while
+/// the sigmas stayed at the 2.5 cm floor (docs/evaluation.md, "Calibration").
 const END_DEPTH_SHARE: f64 = 0.5;
 /// The part of the radial uncertainty that grows with the depth noise, likewise: a one-sided
 /// surface fit couples the axis's depth with the radius, and the stereo error that a block of
