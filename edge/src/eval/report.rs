@@ -132,8 +132,9 @@ pub struct MethodReport {
     /// within one reported sigma, per axis (about 68 % when the sigmas are calibrated).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_one_sigma: Option<WithinSigma>,
-    /// The same for every candidate the method would have proposed (its grasp probability and
-    /// sigmas pass its thresholds), in every frame: the proposals dwell on the nearest log,
+    /// The same for every candidate sure enough to be proposed (its grasp probability and
+    /// sigmas pass the method's thresholds), at any range and in every frame, where a proposal
+    /// is also the nearest within the working range: the proposals dwell on the nearest log,
     /// these cover every log the method was sure enough of.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub proposable_within_one_sigma: Option<WithinSigma>,
