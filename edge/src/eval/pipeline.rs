@@ -251,7 +251,7 @@ struct MethodState {
     proposals_machine: ErrorAccumulator,
     /// The proposals' errors (machine frame) against their reported sigmas.
     sigma_proposals: SigmaCheck,
-    /// The same for every candidate the method would propose, in every frame.
+    /// The same for every candidate sure enough to be proposed, in every frame.
     sigma_proposable: SigmaCheck,
     candidates: ErrorAccumulator,
     grip_ms: Vec<f64>,
