@@ -160,9 +160,7 @@ impl EstimateLine {
             large_end_wrong: None,
         }
     }
-}
 
-impl EstimateLine {
     /// The line with its estimate's errors: `error` (world frame), `machine_error` and the
     /// whole-log model's ends taken into the machine frame, `model_in_machine` ([small, large]),
     /// scored against the true log of `machine_error`.
