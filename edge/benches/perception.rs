@@ -307,7 +307,7 @@ fn bench_cone_fit() {
         .collect();
     let towards_points = Vector3::new(0.0, 5.0, -1.0);
     let config = ConeFitConfig::default();
-    let fit = fit_cone(&points, &towards_points, None, &config);
+    let fit = fit_cone(&points, &towards_points, &config);
     println!(
         "cone fit: radius {:.3} m at the middle, axis error {:.4} rad",
         fit.as_ref().map_or(f64::NAN, |f| f.radius_m),
@@ -330,7 +330,7 @@ fn bench_cone_fit() {
     let towards_flat = Vector3::new(0.0, 0.3, -1.0);
     println!(
         "cone fit, flat patch: {}",
-        match fit_cone(&flat, &towards_flat, None, &config) {
+        match fit_cone(&flat, &towards_flat, &config) {
             Ok(fit) => format!("a radius {:.3} m (expected a failure)", fit.radius_m),
             Err(err) => format!("fails ({err})"),
         }
@@ -353,7 +353,7 @@ fn time_cone_fit(
     let samples: Vec<Duration> = (0..runs)
         .map(|_| {
             let start = Instant::now();
-            let _ = black_box(fit_cone(black_box(points), towards_points, None, config));
+            let _ = black_box(fit_cone(black_box(points), towards_points, config));
             start.elapsed()
         })
         .collect();

@@ -181,19 +181,19 @@ pub fn perpendicular_basis(d: &Vector3<f64>) -> [Vector3<f64>; 2] {
     [e1, d.cross(&e1)]
 }
 
-/// Fits a cone to `points`. `towards_points` is a direction from where the points were seen
-/// towards them (the axis lies beyond the visible surface); `ground` enables the contact prior.
+/// Fits a cone to `points`, free of the ground. `towards_points` is a direction from where the
+/// points were seen towards them (the axis lies beyond the visible surface). The contact prior
+/// needs a measured radius: [`fit_cone_with`].
 pub fn fit_cone(
     points: &[FitPoint],
     towards_points: &Vector3<f64>,
-    ground: Option<&GroundPlane>,
     config: &ConeFitConfig,
 ) -> Result<ConeFit, ConeFitError> {
     fit_cone_with(
         points,
         None,
         towards_points,
-        ground,
+        None,
         ShapePriors::default(),
         config,
     )
@@ -304,9 +304,9 @@ pub fn fit_cone_with(
     }
 }
 
-/// Whether `fit` rests on `plane`: the axis at the middle of the log about one radius up, and,
-/// with a radius measured apart from the fit (`measured_radius`: mean, sigma), its top about
-/// two of those radii up.
+/// Whether `fit` rests on `plane`: the axis at the middle of the log about one radius up, and
+/// its top about two radii up, the radius measured apart from the fit (`measured_radius`: mean,
+/// sigma). Without such a radius, never: the top cannot be checked (a new track's first fits).
 ///
 /// The second test is needed because a one-sided fit trades radius for axis depth: a log on
 /// top of others, fitted with twice its radius, has its axis about one (wrong) radius above the
@@ -322,7 +322,8 @@ fn contact_plausible(
     let axis_height = plane.height_m(&fit.axis_point(mid));
     let radius = fit.radius_at_m(mid);
     let gap = axis_height - radius;
-    let top_fits = measured_radius.is_none_or(|(measured, sigma)| {
+    // No radius measured apart from the fit: nothing to check the top against, so no contact.
+    let top_fits = measured_radius.is_some_and(|(measured, sigma)| {
         let top = axis_height + radius;
         (top - 2.0 * measured).abs() < config.ground_contact_max_gap_m + 4.0 * sigma
     });
@@ -586,7 +587,7 @@ mod tests {
     fn a_one_sided_log_gives_its_axis_radii_and_length() {
         let (points, small_end, axis) = one_sided_log(0.01, 3);
         let towards = Vector3::new(0.0, 0.6, -0.8);
-        let fit = fit_cone(&points, &towards, None, &ConeFitConfig::default()).expect("fit");
+        let fit = fit_cone(&points, &towards, &ConeFitConfig::default()).expect("fit");
         let angle = fit.axis.dot(&axis).abs().acos();
         assert!(angle < 0.01, "axis off by {angle} rad");
         // The axis passes through the true axis (distance of the true small end from it).
@@ -619,7 +620,6 @@ mod tests {
         let fit = fit_cone(
             &points,
             &Vector3::new(0.0, 0.6, -0.8),
-            None,
             &ConeFitConfig::default(),
         )
         .expect("fit");
@@ -640,7 +640,7 @@ mod tests {
             5
         ];
         assert!(matches!(
-            fit_cone(&few, &Vector3::z(), None, &config),
+            fit_cone(&few, &Vector3::z(), &config),
             Err(ConeFitError::TooFewPoints { .. })
         ));
         let same = vec![
@@ -651,7 +651,7 @@ mod tests {
             100
         ];
         assert_eq!(
-            fit_cone(&same, &Vector3::z(), None, &config),
+            fit_cone(&same, &Vector3::z(), &config),
             Err(ConeFitError::Degenerate)
         );
         let nan = vec![
@@ -661,7 +661,7 @@ mod tests {
             };
             100
         ];
-        assert!(fit_cone(&nan, &Vector3::z(), None, &config).is_err());
+        assert!(fit_cone(&nan, &Vector3::z(), &config).is_err());
     }
 
     #[test]
@@ -678,7 +678,8 @@ mod tests {
         // A 12 cm log on top of others, its top 0.48 m up, fitted one-sided with twice its
         // radius: the axis is one (wrong) radius above the ground.
         let doubled = fit_at(0.25, 0.23);
-        assert!(contact_plausible(&doubled, &ground, None, &config));
+        // Without a measured radius its top cannot be checked: not taken for contact.
+        assert!(!contact_plausible(&doubled, &ground, None, &config));
         assert!(!contact_plausible(
             &doubled,
             &ground,
@@ -718,7 +719,7 @@ mod tests {
             .collect();
         let towards = Vector3::new(0.0, 0.3, -1.0);
         assert_eq!(
-            fit_cone(&points, &towards, None, &ConeFitConfig::default()),
+            fit_cone(&points, &towards, &ConeFitConfig::default()),
             Err(ConeFitError::Diverged)
         );
     }

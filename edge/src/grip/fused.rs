@@ -306,11 +306,14 @@ impl TrackModel {
     ) -> (ShapePriors, f64) {
         let mut priors = ShapePriors::default();
         let mut p_wrong = 0.5;
-        if self.silhouette_radii_m.len() >= 3 {
+        if !self.silhouette_radii_m.is_empty() {
             let mut r: Vec<f64> = self.silhouette_radii_m.iter().copied().collect();
             r.sort_by(f64::total_cmp);
             let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
-            priors.radius_m = Some((r[at], 0.015));
+            // One or two silhouettes: wider (either may be occluded). The fit checks ground
+            // contact against this radius and takes none without it.
+            let sigma_m = if r.len() >= 3 { 0.015 } else { 0.025 };
+            priors.radius_m = Some((r[at], sigma_m));
             if self.silhouette_tapers.len() >= 3 {
                 let mut t: Vec<f64> = self.silhouette_tapers.iter().copied().collect();
                 t.sort_by(f64::total_cmp);
