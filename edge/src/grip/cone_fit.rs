@@ -182,8 +182,8 @@ pub fn perpendicular_basis(d: &Vector3<f64>) -> [Vector3<f64>; 2] {
 }
 
 /// Fits a cone to `points`, free of the ground. `towards_points` is a direction from where the
-/// points were seen towards them (the axis lies beyond the visible surface). The contact prior
-/// needs a measured radius: [`fit_cone_with`].
+/// points were seen towards them (the axis lies beyond the visible surface). The ground
+/// contact prior: [`fit_cone_with`].
 pub fn fit_cone(
     points: &[FitPoint],
     towards_points: &Vector3<f64>,
@@ -304,14 +304,17 @@ pub fn fit_cone_with(
     }
 }
 
-/// Whether `fit` rests on `plane`: the axis at the middle of the log about one radius up, and
-/// its top about two radii up, the radius measured apart from the fit (`measured_radius`: mean,
-/// sigma). Without such a radius, never: the top cannot be checked (a new track's first fits).
+/// Whether `fit` rests on `plane`. With a radius measured apart from the fit
+/// (`measured_radius`: mean, sigma; the silhouette's), its top, which the points show, about
+/// two of those radii up. Without one (a new track's first fits), the axis at the middle of the
+/// log about the fit's own radius up, which a one-sided fit of a log on others can pass
+/// (below): the caller must not trust that contact for the grip's uncertainty (the fused
+/// method does not).
 ///
-/// The second test is needed because a one-sided fit trades radius for axis depth: a log on
-/// top of others, fitted with twice its radius, has its axis about one (wrong) radius above the
-/// ground, and the contact prior would then hold that radius. Its top, which the points show,
-/// is far above two measured radii.
+/// A one-sided fit trades radius for axis depth, keeping the visible surface where it is, so
+/// its axis height says little: a log on top of others, fitted with twice its radius, has its
+/// axis about one (wrong) radius above the ground, and a log on the ground fitted the same way
+/// has its axis near the ground. Their tops tell them apart.
 fn contact_plausible(
     fit: &ConeFit,
     plane: &GroundPlane,
@@ -321,13 +324,13 @@ fn contact_plausible(
     let mid = 0.5 * (fit.s_range_m[0] + fit.s_range_m[1]);
     let axis_height = plane.height_m(&fit.axis_point(mid));
     let radius = fit.radius_at_m(mid);
-    let gap = axis_height - radius;
-    // No radius measured apart from the fit: nothing to check the top against, so no contact.
-    let top_fits = measured_radius.is_some_and(|(measured, sigma)| {
-        let top = axis_height + radius;
-        (top - 2.0 * measured).abs() < config.ground_contact_max_gap_m + 4.0 * sigma
-    });
-    gap.abs() < config.ground_contact_max_gap_m && top_fits
+    match measured_radius {
+        Some((measured, sigma)) => {
+            let top = axis_height + radius;
+            (top - 2.0 * measured).abs() < config.ground_contact_max_gap_m + 4.0 * sigma
+        }
+        None => (axis_height - radius).abs() < config.ground_contact_max_gap_m,
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -678,10 +681,28 @@ mod tests {
         // A 12 cm log on top of others, its top 0.48 m up, fitted one-sided with twice its
         // radius: the axis is one (wrong) radius above the ground.
         let doubled = fit_at(0.25, 0.23);
-        // Without a measured radius its top cannot be checked: not taken for contact.
-        assert!(!contact_plausible(&doubled, &ground, None, &config));
+        // Without a measured radius only its axis height is checked, and it passes.
+        assert!(contact_plausible(&doubled, &ground, None, &config));
         assert!(!contact_plausible(
             &doubled,
+            &ground,
+            Some((0.12, 0.015)),
+            &config
+        ));
+        // The same log seen well, resting on two others (its top 0.46 m up): not on the ground.
+        assert!(!contact_plausible(
+            &fit_at(0.34, 0.12),
+            &ground,
+            Some((0.12, 0.015)),
+            &config
+        ));
+        // A 12 cm log on the ground fitted one-sided with twice its radius: its axis near the
+        // ground, its top 0.24 m up, two measured radii. Resting (the axis height alone would
+        // say not).
+        let deep = fit_at(0.0, 0.24);
+        assert!(!contact_plausible(&deep, &ground, None, &config));
+        assert!(contact_plausible(
+            &deep,
             &ground,
             Some((0.12, 0.015)),
             &config

@@ -311,7 +311,7 @@ impl TrackModel {
             r.sort_by(f64::total_cmp);
             let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
             // One or two silhouettes: wider (either may be occluded). The fit checks ground
-            // contact against this radius and takes none without it.
+            // contact against this radius; a contact taken without it is not trusted.
             let sigma_m = if r.len() >= 3 { 0.015 } else { 0.025 };
             priors.radius_m = Some((r[at], sigma_m));
             if self.silhouette_tapers.len() >= 3 {
@@ -1224,10 +1224,14 @@ fn estimate_instance(
         return out;
     };
 
-    // 5. Grip point and its uncertainty.
+    // 5. Grip point and its uncertainty. A ground contact counts for the sigmas only when
+    // the fit's top was checked against a silhouette radius: a new track's first fit can be
+    // held to the ground with twice a top-layer log's radius.
+    let contact_checked = fit.ground_contact && priors.radius_m.is_some();
     let Some(grip) = grip_of(
         &whole,
         &fit,
+        contact_checked,
         taper_p_wrong,
         model.recent_grips_in_world.make_contiguous(),
         &ctx.camera_in_world,
@@ -1494,6 +1498,7 @@ fn nominal_centre_of_gravity_offset_m(length_m: f64, mean_radius_m: f64, taper: 
 fn grip_of(
     whole: &LogModel,
     fit: &ConeFit,
+    contact_checked: bool,
     taper_p_wrong: f64,
     earlier_grips_in_world: &[Point3<f64>],
     camera_in_world: &Point3<f64>,
@@ -1565,7 +1570,7 @@ fn grip_of(
             missing / 12.0_f64.sqrt()
         }
     };
-    let [floor_r, floor_v] = if fit.ground_contact {
+    let [floor_r, floor_v] = if contact_checked {
         SIGMA_FLOOR_M
     } else {
         [SIGMA_FLOOR_UNSUPPORTED_M; 2]
@@ -1763,11 +1768,11 @@ mod tests {
     }
 
     #[test]
-    fn a_new_tracks_first_fit_is_not_taken_for_ground_contact() {
+    fn a_new_tracks_first_fit_is_not_trusted_to_rest_on_the_ground() {
         // A log on the ground, seen from a standing machine. A track's first fit has no
-        // silhouette radius yet, so nothing to check its top against: it is judged as a log
-        // resting on others (the wide floor), and from the next frame on as resting on the
-        // ground.
+        // silhouette radius yet, so nothing to check its top against: its sigmas are those of
+        // a log resting on others (the wide floor), and from the next frame on those of a log
+        // resting on the ground.
         let log =
             synthetic::log_on_ground(1, (4.5, 0.0), std::f64::consts::FRAC_PI_2, 4.0, 0.24, 0.3);
         let scene = Scene {
@@ -2199,13 +2204,14 @@ mod tests {
         // The silhouettes' sign, certain: the seen ends and the taper's spread around the
         // nominal one decide the axial sigma.
         let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
-        let sure = grip_of(&known, &fit, 0.0, &[], &camera, &config).unwrap();
+        let sure = grip_of(&known, &fit, fit.ground_contact, 0.0, &[], &camera, &config).unwrap();
         assert!(sure.sigma_m[1] < 0.06, "{:?}", sure.sigma_m);
         // Seen from 12 m instead of 5 m, the depth noise makes the ends and the axis's depth
         // more uncertain.
         let far = grip_of(
             &known,
             &fit,
+            fit.ground_contact,
             0.0,
             &[],
             &Point3::new(1.0, -10.0, 2.0),
@@ -2218,7 +2224,7 @@ mod tests {
         assert!(far[0] > 0.11 && near[0] < 0.085, "{far:?} {near:?}");
         // No sign: the model about the middle, the truth a nominal offset to either side.
         let flat = whole_log(&fit, &seen, &config, None).unwrap();
-        let unsure = grip_of(&flat, &fit, 0.5, &[], &camera, &config).unwrap();
+        let unsure = grip_of(&flat, &fit, fit.ground_contact, 0.5, &[], &camera, &config).unwrap();
         assert!(unsure.sigma_m[1] >= offset, "{:?}", unsure.sigma_m);
         // Over the proposal's limit (10 cm): such a log waits until its large end is known.
         assert!(
