@@ -1775,29 +1775,17 @@ mod tests {
         // resting on the ground.
         let log =
             synthetic::log_on_ground(1, (4.5, 0.0), std::f64::consts::FRAC_PI_2, 4.0, 0.24, 0.3);
-        let scene = Scene {
-            intrinsics: intrinsics(),
-            world_from_camera: synthetic::camera_pose(Point3::new(0.0, 0.0, 2.0), 0.0, 0.35),
-            logs: vec![log],
-            ground: true,
-        };
         let mut estimator = FusedEstimator::new(FusedConfig::default());
         let mut radial_sigmas = Vec::new();
         for frame in 0..4_u32 {
-            let mut rendered = synthetic::render(&scene, u64::from(frame));
-            add_noise(&mut rendered.frame.depth_m, 560.0, 300 + u64::from(frame));
-            let tracks = vec![Some(track(0, 1, frame))];
-            let out = estimate_frame(
-                &mut estimator,
-                &rendered.frame,
-                &rendered.instances,
-                &tracks,
-            );
+            let (rendered, instances, tracks) = view(&[log], frame);
+            let out = estimate_frame(&mut estimator, &rendered, &instances, &tracks);
             if let Some(sigma) = out.estimates.first().and_then(|e| e.sigma_m) {
                 radial_sigmas.push(sigma[0]);
             }
         }
-        // (The track's very first frame gives no estimate: its points start the model.)
+        // (A track's first frame is no candidate, as in the paper: it was not tracked in the
+        // frame before. Its points start the model.)
         assert_eq!(radial_sigmas.len(), 3, "{radial_sigmas:?}");
         assert!(
             radial_sigmas[0] >= SIGMA_FLOOR_UNSUPPORTED_M,
