@@ -327,7 +327,7 @@ fn contact_plausible(
     match measured_radius {
         Some((measured, sigma)) => {
             let top = axis_height + radius;
-            (top - 2.0 * measured).abs() < config.ground_contact_max_gap_m + 4.0 * sigma
+            (top - 2.0 * measured).abs() < config.ground_contact_max_gap_m + 2.0 * sigma
         }
         None => (axis_height - radius).abs() < config.ground_contact_max_gap_m,
     }
