@@ -204,20 +204,25 @@ pub mod skip {
 }
 
 /// Errors against reported sigmas, per axis (radial, axial, vertical).
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 struct SigmaCheck {
     estimates: u64,
     within_one: [u64; 3],
     within_two: [u64; 3],
     /// Sums of (error / sigma)^2.
     z_squared: [f64; 3],
+    /// Per true log: its estimates and how many fell within one sigma, per axis.
+    per_log: BTreeMap<u16, (u64, [u64; 3])>,
 }
 
 impl SigmaCheck {
     fn add(&mut self, error: &EstimateError, sigma_m: [f64; 3]) {
         self.estimates += 1;
         let errors = [error.radial_m, error.axial_m, error.vertical_m];
+        let log = self.per_log.entry(error.log_id).or_default();
+        log.0 += 1;
         for (axis, (err, s)) in errors.into_iter().zip(sigma_m).enumerate() {
+            log.1[axis] += u64::from(err.abs() <= s);
             self.within_one[axis] += u64::from(err.abs() <= s);
             self.within_two[axis] += u64::from(err.abs() <= 2.0 * s);
             if s > 0.0 {
@@ -237,6 +242,15 @@ impl SigmaCheck {
                 vertical_pct: pct(self.within_one[2]),
                 within_two_pct: self.within_two.map(pct),
                 z_rms: self.z_squared.map(|sum| (sum / n).sqrt()),
+                logs: self.per_log.len() as u64,
+                log_weighted_pct: std::array::from_fn(|axis| {
+                    let shares: f64 = self
+                        .per_log
+                        .values()
+                        .map(|(count, within)| within[axis] as f64 / *count as f64)
+                        .sum();
+                    100.0 * shares / self.per_log.len() as f64
+                }),
             }
         })
     }
@@ -637,4 +651,45 @@ fn write_line(sink: &mut dyn Write, line: &EstimateLine) -> Result<(), EvalError
     serde_json::to_writer(&mut *sink, line)
         .map_err(|e| EvalError::WriteEstimates(std::io::Error::other(e)))?;
     sink.write_all(b"\n").map_err(EvalError::WriteEstimates)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn error(log_id: u16, radial_m: f64) -> EstimateError {
+        EstimateError {
+            log_index: usize::from(log_id),
+            log_id,
+            axial_m: 0.0,
+            radial_m,
+            vertical_m: 0.0,
+            distance_m: radial_m.abs(),
+            roll_rad: 0.0,
+            yaw_rad: 0.0,
+            section: None,
+            verdict: None,
+        }
+    }
+
+    #[test]
+    fn the_log_weighted_share_counts_each_log_once() {
+        let mut check = SigmaCheck::default();
+        // Log 1: nine estimates well within their 2 cm; log 2: one 5 cm off.
+        for _ in 0..9 {
+            check.add(&error(1, 0.01), [0.02; 3]);
+        }
+        check.add(&error(2, -0.05), [0.02; 3]);
+        let report = check.report().expect("estimates");
+        assert_eq!((report.estimates, report.logs), (10, 2));
+        assert!((report.radial_pct - 90.0).abs() < 1e-9, "{report:?}");
+        assert!(
+            (report.log_weighted_pct[0] - 50.0).abs() < 1e-9,
+            "{report:?}"
+        );
+        assert!(
+            (report.log_weighted_pct[1] - 100.0).abs() < 1e-9,
+            "{report:?}"
+        );
+    }
 }

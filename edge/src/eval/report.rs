@@ -12,7 +12,8 @@
 //!                        "skips"* {reason: count},
 //!                        "all_candidates"* {estimates, rmse_m, rmse_rad, ...},
 //!                        "machine_frame"* {same keys}, "within_one_sigma"* {estimates,
-//!                        radial_pct, axial_pct, vertical_pct, within_two_pct [3], z_rms [3]},
+//!                        radial_pct, axial_pct, vertical_pct, within_two_pct [3], z_rms [3],
+//!                        logs, log_weighted_pct [3]},
 //!                        "proposable_within_one_sigma"* {same keys}
 //!                        (methods with a sigma only)}}}
 //! ```
@@ -191,6 +192,15 @@ pub struct WithinSigma {
     /// small, a few large) it can be near 1 while more than 68 % fall within one sigma.
     #[serde(default)]
     pub z_rms: [f64; 3],
+    /// True logs among the estimates.
+    #[serde(default)]
+    pub logs: u64,
+    /// Share within one sigma with each true log weighted equally (each log's own share,
+    /// averaged over the logs), radial / axial / vertical. A log proposed in a hundred frames
+    /// counts a hundred times in the shares above, and its errors are much the same in each:
+    /// this one counts the logs as the independent draws they are.
+    #[serde(default)]
+    pub log_weighted_pct: [f64; 3],
 }
 
 /// The result of one `eval` run.
@@ -465,7 +475,8 @@ impl EvalReport {
                         out,
                         "{name}, errors within one reported sigma (machine frame, {} {what}): \
                          radial {:.1} %, axial {:.1} %, vertical {:.1} %; within two: {:.1} / \
-                         {:.1} / {:.1} %; RMS of error / sigma: {:.2} / {:.2} / {:.2}",
+                         {:.1} / {:.1} %; RMS of error / sigma: {:.2} / {:.2} / {:.2}; each of \
+                         the {} logs weighted equally: {:.1} / {:.1} / {:.1} %",
                         c.estimates,
                         c.radial_pct,
                         c.axial_pct,
@@ -475,7 +486,11 @@ impl EvalReport {
                         c.within_two_pct[2],
                         c.z_rms[0],
                         c.z_rms[1],
-                        c.z_rms[2]
+                        c.z_rms[2],
+                        c.logs,
+                        c.log_weighted_pct[0],
+                        c.log_weighted_pct[1],
+                        c.log_weighted_pct[2]
                     );
                 }
             }
