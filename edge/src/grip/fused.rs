@@ -191,7 +191,11 @@ impl LogModel {
 /// grid and model error for a log resting on the ground (the contact prior holds the axis
 /// height, so vertical is the better known; radially the depth noise adds
 /// [`RADIAL_DEPTH_SHARE`])...
-const SIGMA_FLOOR_M: [f64; 2] = [0.015, 0.01];
+///
+/// Vertical was 1 cm until 2026-12-21's seventh session: over the proposable grips of 21
+/// calibration worlds (docs/evaluation.md, "Calibration") 88 % of the vertical errors fell
+/// within one sigma, in every range and track age; 5 mm brings them to 79 %.
+const SIGMA_FLOOR_M: [f64; 2] = [0.015, 0.005];
 /// ... and for a log resting on other logs or on nothing seen: a one-sided surface fit leaves
 /// radius and axis depth coupled, which the covariance of the fit alone underrates (measured on
 /// the dense pile's second layer, docs/evaluation.md).
@@ -735,11 +739,19 @@ impl GripEstimator for FusedEstimator {
         "fused"
     }
 
-    /// A candidate whose grasp probability and sigmas pass the thresholds. (Logs with too few
-    /// frames of evidence are also passed over by [`Self::estimate`]; they are not candidates
-    /// long enough to matter here.)
+    /// A candidate whose grasp probability and sigmas pass the thresholds and whose track has
+    /// fused `min_frames_fused` frames or more, as [`Self::estimate`] requires of its own
+    /// proposal: so an operator's choice cannot propose a log that the method holds back as
+    /// too new, and `eval` calibrates the sigmas of what can be proposed. (A track's first
+    /// grips are its least accurate: on the calibration worlds of docs/evaluation.md the first
+    /// two proposable-looking grips of a track were off by 3-6 cm radially at the median, the
+    /// later ones by 1.2 cm, with the same sigmas.)
     fn proposable(&self, e: &GripEstimate) -> bool {
-        e.candidate && certain(e, &self.config)
+        e.candidate
+            && certain(e, &self.config)
+            && e.track_id
+                .and_then(|t| self.tracks.get(&t))
+                .is_some_and(|m| m.frames >= self.config.min_frames_fused)
     }
 
     fn forget(&mut self, tracks: &[TrackId]) {
@@ -2075,11 +2087,23 @@ mod tests {
 
     #[test]
     fn only_certain_candidates_are_proposable() {
-        let estimator = FusedEstimator::new(FusedConfig::default());
+        let mut estimator = FusedEstimator::new(FusedConfig::default());
         let mut e = crate::grip::tests::estimate(0, 4.0, true);
         assert!(!estimator.proposable(&e), "no sigma, no probability");
         e.sigma_m = Some([0.02, 0.05, 0.01]);
         e.grasp_probability = Some(0.99);
+        let track = e.track_id.expect("a tracked estimate");
+        assert!(
+            !estimator.proposable(&e),
+            "a track the method has no model of"
+        );
+        let young = TrackModel {
+            frames: estimator.config.min_frames_fused - 1,
+            ..TrackModel::default()
+        };
+        estimator.tracks.insert(track, young);
+        assert!(!estimator.proposable(&e), "too few frames fused");
+        estimator.tracks.get_mut(&track).expect("inserted").frames += 1;
         assert!(estimator.proposable(&e));
         e.sigma_m = Some([0.02, 0.2, 0.01]);
         assert!(!estimator.proposable(&e), "axial sigma over 10 cm");
