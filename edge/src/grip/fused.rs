@@ -194,7 +194,7 @@ impl LogModel {
 ///
 /// Vertical was 1 cm until 2026-12-21's seventh session: over the proposable grips of 21
 /// calibration worlds (docs/evaluation.md, "Calibration") 88 % of the vertical errors fell
-/// within one sigma, in every range and track age; 5 mm brings them to 79 %.
+/// within one sigma (76-94 % in each metre of range); 5 mm brings them to 79 %.
 const SIGMA_FLOOR_M: [f64; 2] = [0.015, 0.005];
 /// ... and for a log resting on other logs or on nothing seen: a one-sided surface fit leaves
 /// radius and axis depth coupled, which the covariance of the fit alone underrates (measured on
@@ -742,10 +742,7 @@ impl GripEstimator for FusedEstimator {
     /// A candidate whose grasp probability and sigmas pass the thresholds and whose track has
     /// fused `min_frames_fused` frames or more, as [`Self::estimate`] requires of its own
     /// proposal: so an operator's choice cannot propose a log that the method holds back as
-    /// too new, and `eval` calibrates the sigmas of what can be proposed. (A track's first
-    /// grips are its least accurate: on the calibration worlds of docs/evaluation.md the first
-    /// two proposable-looking grips of a track were off by 3-6 cm radially at the median, the
-    /// later ones by 1.2 cm, with the same sigmas.)
+    /// too new, and `eval` calibrates the sigmas of what can be proposed.
     fn proposable(&self, e: &GripEstimate) -> bool {
         e.candidate
             && certain(e, &self.config)
