@@ -222,8 +222,9 @@ impl SigmaCheck {
         let log = self.per_log.entry(error.log_id).or_default();
         log.0 += 1;
         for (axis, (err, s)) in errors.into_iter().zip(sigma_m).enumerate() {
-            log.1[axis] += u64::from(err.abs() <= s);
-            self.within_one[axis] += u64::from(err.abs() <= s);
+            let within = u64::from(err.abs() <= s);
+            log.1[axis] += within;
+            self.within_one[axis] += within;
             self.within_two[axis] += u64::from(err.abs() <= 2.0 * s);
             if s > 0.0 {
                 self.z_squared[axis] += (err / s).powi(2);

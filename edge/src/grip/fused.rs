@@ -296,6 +296,12 @@ fn push_bounded<T>(values: &mut std::collections::VecDeque<T>, value: T, cap: us
 }
 
 impl TrackModel {
+    /// Whether the map holds enough frames (`min_frames_fused`) for its model to gate the
+    /// next points and its estimates to be proposed.
+    fn seasoned(&self, config: &FusedConfig) -> bool {
+        self.frames >= config.min_frames_fused
+    }
+
     /// The priors for the next fit, and the probability that the taper's sign is wrong.
     /// - Radius: from the silhouettes seen, a high quantile (an occluded silhouette is narrower,
     ///   never wider, than the log).
@@ -748,7 +754,7 @@ impl GripEstimator for FusedEstimator {
             && certain(e, &self.config)
             && e.track_id
                 .and_then(|t| self.tracks.get(&t))
-                .is_some_and(|m| m.frames >= self.config.min_frames_fused)
+                .is_some_and(|m| m.seasoned(&self.config))
     }
 
     fn forget(&mut self, tracks: &[TrackId]) {
@@ -1146,7 +1152,7 @@ fn estimate_instance(
     }
     // Points off a seasoned model's surface are another log's: they stay out of the map.
     match &model.fit {
-        Some(fit) if model.frames >= config.min_frames_fused => {
+        Some(fit) if model.seasoned(&config) => {
             let gate = config.surface_gate_m.max(3.0 * fit.residual_sigma_m);
             points.clear();
             points.extend(kept.iter().filter(|p| fit.residual_m(p).abs() < gate));
@@ -1220,7 +1226,7 @@ fn estimate_instance(
         out.skips.add(SkipReason::DegenerateShape);
         return out;
     }
-    let seasoned = model.frames >= config.min_frames_fused;
+    let seasoned = model.seasoned(&config);
     observe_ends(model, &fit, &kept, input, pose);
     // The priors' taper is along `start_axis`; the fit may have turned the axis round.
     let prior_taper = priors
