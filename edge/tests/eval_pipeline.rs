@@ -273,16 +273,24 @@ fn check_calibration(name: &str, c: &WithinSigma, lines: &[&EstimateLine]) {
 /// second calibration figure counts, and each names where its model's ends lie.
 fn check_proposable_figures(report: &MethodReport, lines: &[EstimateLine]) {
     let config = FusedConfig::default();
-    let proposable: Vec<&EstimateLine> = lines
+    let fused: Vec<&EstimateLine> = lines.iter().filter(|l| l.method == "fused").collect();
+    let proposable: Vec<&EstimateLine> = fused
         .iter()
-        .filter(|l| l.method == "fused" && l.error.is_some())
-        .filter(|l| {
-            l.grasp_probability
-                .is_some_and(|p| p >= config.min_grasp_probability)
-                && l.sigma
-                    .is_some_and(|s| s.iter().zip(config.max_sigma_m).all(|(s, m)| *s <= m))
-        })
+        .copied()
+        .filter(|l| l.proposable && l.error.is_some())
         .collect();
+    // What the lines call proposable passes the method's thresholds; a few that pass them are
+    // held back (a track with too few frames or grips yet).
+    let passing = |l: &&EstimateLine| {
+        l.grasp_probability
+            .is_some_and(|p| p >= config.min_grasp_probability)
+            && l.sigma
+                .is_some_and(|s| s.iter().zip(config.max_sigma_m).all(|(s, m)| *s <= m))
+    };
+    assert!(proposable.iter().all(passing));
+    assert!(fused.iter().filter(|l| l.proposed).all(|l| l.proposable));
+    let held_back = fused.iter().filter(|l| passing(l) && !l.proposable).count();
+    assert!(held_back > 0, "a track's first grips are held back");
     assert!(
         proposable.len() as u64 >= report.frames_with_proposal,
         "every proposal is proposable"

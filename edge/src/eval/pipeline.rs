@@ -90,6 +90,11 @@ pub struct EstimateLine {
     pub track: Option<u64>,
     /// The frame's proposal (the one the paper's tables count).
     pub proposed: bool,
+    /// A candidate the method would propose if it were the nearest in range
+    /// ([`GripEstimator::proposable`]): the ones the `proposable_within_one_sigma` figures
+    /// count, when scored.
+    #[serde(default)]
+    pub proposable: bool,
     /// Grip point on the measured log surface.
     pub grip_surface: [f64; 3],
     /// Grip point on the log axis, `null` when the method does not estimate it (the paper's).
@@ -136,7 +141,13 @@ pub struct EstimateLine {
 }
 
 impl EstimateLine {
-    fn new(frame: &Frame, method: &str, e: &GripEstimate, proposed: bool) -> Self {
+    fn new(
+        frame: &Frame,
+        method: &str,
+        e: &GripEstimate,
+        proposed: bool,
+        proposable: bool,
+    ) -> Self {
         let p = e.grip_point_in_world;
         let a = e.axis_in_world;
         Self {
@@ -145,6 +156,7 @@ impl EstimateLine {
             method: method.to_owned(),
             track: e.track_id.map(|t| t.0),
             proposed,
+            proposable,
             grip_surface: [p.x, p.y, p.z],
             grip_axis: e.axis_point_in_world.map(|q| [q.x, q.y, q.z]),
             axis: [a.x, a.y, a.z],
@@ -353,7 +365,7 @@ impl MethodState {
                     .as_ref()
                     .zip(e.log_model.as_ref())
                     .map(|(c, m)| [c * m.small_end, c * m.large_end]);
-                let line = EstimateLine::new(frame, self.estimator.name(), e, proposed)
+                let line = EstimateLine::new(frame, self.estimator.name(), e, proposed, proposable)
                     .with_errors(
                         error.as_ref(),
                         machine_error.as_ref(),

@@ -286,6 +286,8 @@ const SILHOUETTES: usize = 40;
 const SILHOUETTE_TAPER_SYSTEMATIC: f64 = 0.002;
 /// Grip estimates a track keeps for their scatter.
 const GRIP_HISTORY: usize = 10;
+/// Grips (a frame's own included) from which their scatter is measured.
+const SCATTER_MIN_GRIPS: usize = 3;
 
 /// Appends `value`, dropping the oldest when `values` already holds `cap`.
 fn push_bounded<T>(values: &mut std::collections::VecDeque<T>, value: T, cap: usize) {
@@ -300,6 +302,16 @@ impl TrackModel {
     /// next points and its estimates to be proposed.
     fn seasoned(&self, config: &FusedConfig) -> bool {
         self.frames >= config.min_frames_fused
+    }
+
+    /// Whether the track's estimates may be proposed: seasoned, and with [`SCATTER_MIN_GRIPS`]
+    /// grips (its latest included) so that their scatter is part of the sigmas. A track's first
+    /// two grips were off by more than their sigmas said. Over the grips of the 21 calibration
+    /// worlds (docs/evaluation.md, "Calibration") that passed the other tests, within one
+    /// radial / axial / vertical sigma were 22 / 44 / 50 % of the 18 first grips, 44 / 55 / 52 %
+    /// of the 73 second, and 68 / 67 / 69 % of the 72 third.
+    fn may_propose(&self, config: &FusedConfig) -> bool {
+        self.seasoned(config) && self.recent_grips_in_world.len() >= SCATTER_MIN_GRIPS
     }
 
     /// The priors for the next fit, and the probability that the taper's sign is wrong.
@@ -746,15 +758,15 @@ impl GripEstimator for FusedEstimator {
     }
 
     /// A candidate whose grasp probability and sigmas pass the thresholds and whose track has
-    /// fused `min_frames_fused` frames or more, as [`Self::estimate`] requires of its own
-    /// proposal: so an operator's choice cannot propose a log that the method holds back as
+    /// fused `min_frames_fused` frames or more and given [`SCATTER_MIN_GRIPS`] grips, as
+    /// [`Self::estimate`] requires of its own proposal: so an operator's choice cannot propose a log that the method holds back as
     /// too new, and `eval` calibrates the sigmas of what can be proposed.
     fn proposable(&self, e: &GripEstimate) -> bool {
         e.candidate
             && certain(e, &self.config)
             && e.track_id
                 .and_then(|t| self.tracks.get(&t))
-                .is_some_and(|m| m.seasoned(&self.config))
+                .is_some_and(|m| m.may_propose(&self.config))
     }
 
     fn forget(&mut self, tracks: &[TrackId]) {
@@ -821,7 +833,7 @@ impl GripEstimator for FusedEstimator {
             without_depth += usize::from(outcome.without_depth);
             if let Some(estimate) = outcome.estimate {
                 out.estimates.push(estimate);
-                if !outcome.seasoned {
+                if !outcome.may_propose {
                     unseasoned.push(out.estimates.len() - 1);
                 }
             }
@@ -942,8 +954,9 @@ struct InstanceOutcome {
     /// Tried, and no point under its mask had depth.
     without_depth: bool,
     estimate: Option<GripEstimate>,
-    /// The estimate's model has enough frames of evidence to be proposed.
-    seasoned: bool,
+    /// The estimate's model has enough frames and grips to be proposed
+    /// ([`TrackModel::may_propose`]).
+    may_propose: bool,
 }
 
 /// A track's instances of the frame (indices, in order) and its model, worked on by one thread.
@@ -1226,7 +1239,6 @@ fn estimate_instance(
         out.skips.add(SkipReason::DegenerateShape);
         return out;
     }
-    let seasoned = model.seasoned(&config);
     observe_ends(model, &fit, &kept, input, pose);
     // The priors' taper is along `start_axis`; the fit may have turned the axis round.
     let prior_taper = priors
@@ -1256,6 +1268,7 @@ fn estimate_instance(
         return out;
     };
     push_bounded(&mut model.recent_grips_in_world, grip.point, GRIP_HISTORY);
+    let may_propose = model.may_propose(&config);
     let camera_from_world = pose.inverse();
     let grip_in_camera = camera_from_world * grip.point;
     let mut axis_in_camera = camera_from_world.rotation * fit.axis.into_inner();
@@ -1287,7 +1300,7 @@ fn estimate_instance(
         sigma_m: Some(grip.sigma_m),
         grasp_probability: Some(grip.probability),
     });
-    out.seasoned = seasoned;
+    out.may_propose = may_propose;
     out
 }
 
@@ -1631,7 +1644,7 @@ fn grip_of(
 /// (docs/evaluation.md).
 fn scatter_m(earlier: &[Point3<f64>], point: &Point3<f64>, axes: [&Vector3<f64>; 3]) -> [f64; 3] {
     let n = earlier.len() + 1;
-    if n < 3 {
+    if n < SCATTER_MIN_GRIPS {
         return [0.0; 3];
     }
     let mean = earlier.iter().fold(point.coords, |acc, p| acc + p.coords) / n as f64;
@@ -2106,7 +2119,14 @@ mod tests {
         };
         estimator.tracks.insert(track, young);
         assert!(!estimator.proposable(&e), "too few frames fused");
-        estimator.tracks.get_mut(&track).expect("inserted").frames += 1;
+        let model = estimator.tracks.get_mut(&track).expect("inserted");
+        model.frames += 1;
+        for _ in 1..SCATTER_MIN_GRIPS {
+            model.recent_grips_in_world.push_back(e.grip_point_in_world);
+        }
+        assert!(!estimator.proposable(&e), "too few grips for their scatter");
+        let model = estimator.tracks.get_mut(&track).expect("inserted");
+        model.recent_grips_in_world.push_back(e.grip_point_in_world);
         assert!(estimator.proposable(&e));
         e.sigma_m = Some([0.02, 0.2, 0.01]);
         assert!(!estimator.proposable(&e), "axial sigma over 10 cm");
