@@ -1992,6 +1992,39 @@ mod tests {
     }
 
     #[test]
+    fn a_track_is_proposed_only_once_three_grips_measure_its_scatter() {
+        // One log in full view. The frame rule is relaxed to one frame and any sigma and
+        // probability pass, so that the grip rule is the only one that can hold the log back.
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let log = synthetic::log_on_ground(1, (4.5, 0.0), half_pi, 4.0, 0.26, 0.3);
+        let mut estimator = FusedEstimator::new(FusedConfig {
+            min_frames_fused: 1,
+            min_grasp_probability: 0.0,
+            max_sigma_m: [f64::INFINITY; 3],
+            ..FusedConfig::default()
+        });
+        // Per frame: grips the track has given so far, and whether the frame proposed it.
+        let mut history = Vec::new();
+        for frame in 0..8_u32 {
+            let (f, instances, tracks) = view(&[log], frame);
+            let out = estimate_frame(&mut estimator, &f, &instances, &tracks);
+            let grips = estimator
+                .tracks
+                .get(&TrackId(1))
+                .map_or(0, |m| m.recent_grips_in_world.len());
+            let proposed = out.proposal().and_then(|e| e.track_id) == Some(TrackId(1));
+            if let Some(e) = out.estimates.first() {
+                assert_eq!(estimator.proposable(e), proposed, "frame {frame}");
+            }
+            history.push((grips, proposed));
+        }
+        // A grip every frame from the second (the first has no estimate); proposed from the
+        // third grip on.
+        let expected: Vec<(usize, bool)> = (0..8).map(|g| (g, g >= SCATTER_MIN_GRIPS)).collect();
+        assert_eq!(history, expected);
+    }
+
+    #[test]
     fn a_neighbour_merged_into_the_mask_stays_out_of_the_model() {
         let half_pi = std::f64::consts::FRAC_PI_2;
         // The near log of two touching ones; from frame 8 on the segmenter merges the far one
