@@ -759,8 +759,9 @@ impl GripEstimator for FusedEstimator {
 
     /// A candidate whose grasp probability and sigmas pass the thresholds and whose track has
     /// fused `min_frames_fused` frames or more and given [`SCATTER_MIN_GRIPS`] grips, as
-    /// [`Self::estimate`] requires of its own proposal: so an operator's choice cannot propose a log that the method holds back as
-    /// too new, and `eval` calibrates the sigmas of what can be proposed.
+    /// [`Self::estimate`] requires of its own proposal: so an operator's choice cannot propose
+    /// a log that the method holds back as too new, and `eval` calibrates the sigmas of what
+    /// can be proposed.
     fn proposable(&self, e: &GripEstimate) -> bool {
         e.candidate
             && certain(e, &self.config)
@@ -825,7 +826,8 @@ impl GripEstimator for FusedEstimator {
         let outcomes = self.estimate_instances(&context);
         self.labels = labels;
         let (mut tried, mut without_depth) = (0_usize, 0_usize);
-        // Estimates of logs with too little evidence yet (never proposed).
+        // Estimates of logs with too little evidence yet: too few frames or grips (never
+        // proposed).
         let mut unseasoned: Vec<usize> = Vec::new();
         for outcome in outcomes {
             out.skips.merge(&outcome.skips);
