@@ -299,7 +299,7 @@ fn push_bounded<T>(values: &mut std::collections::VecDeque<T>, value: T, cap: us
 
 impl TrackModel {
     /// Whether the map holds enough frames (`min_frames_fused`) for its model to gate the
-    /// next points and its estimates to be proposed.
+    /// next points; with enough grips too, its estimates may be proposed (`may_propose`).
     fn seasoned(&self, config: &FusedConfig) -> bool {
         self.frames >= config.min_frames_fused
     }
