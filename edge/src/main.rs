@@ -22,6 +22,9 @@ enum Command {
     /// Evaluate grip estimation against the truth of a simulated or recorded source, and print
     /// the paper's tables.
     Eval(loggrip_edge::eval::cli::EvalArgs),
+    /// Pool the uncertainty calibration of several `eval --json` reports (each log of each
+    /// report one draw) and print the shares within one sigma with their 95 % intervals.
+    Calibration(loggrip_edge::eval::calibration::CalibrationArgs),
 }
 
 fn main() -> ExitCode {
@@ -47,6 +50,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Sim(args) => loggrip_edge::sim::cli::run(&args)?,
         Command::Eval(args) => loggrip_edge::eval::cli::run(&args)?,
+        Command::Calibration(args) => loggrip_edge::eval::calibration::run(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -266,7 +266,29 @@ fn check_calibration(name: &str, c: &WithinSigma, lines: &[&EstimateLine]) {
         assert!((100.0 * within_two / n - c.within_two_pct[axis]).abs() < 1e-9);
         assert!((z_rms - c.z_rms[axis]).abs() < 1e-9, "{name} axis {axis}");
         assert!(c.within_two_pct[axis] >= pct && c.z_rms[axis] > 0.0);
+        // The per-log counts hold every estimate once, and the bootstrap over those logs
+        // brackets the shares.
+        let within_by_log: u64 = c.per_log.iter().map(|l| l.within_one[axis]).sum();
+        assert_eq!(within_by_log, within as u64, "{name} axis {axis}");
+        for (share, [lo, hi]) in [
+            (pct, c.interval_95_pct[axis]),
+            (
+                c.log_weighted_pct[axis],
+                c.log_weighted_interval_95_pct[axis],
+            ),
+        ] {
+            assert!(
+                (0.0..=100.0).contains(&lo) && lo <= share + 1e-9 && share <= hi + 1e-9,
+                "{name} axis {axis}: {share} outside [{lo}, {hi}]"
+            );
+        }
     }
+    assert_eq!(c.per_log.len() as u64, c.logs, "{name}");
+    assert_eq!(
+        c.per_log.iter().map(|l| l.estimates).sum::<u64>(),
+        c.estimates,
+        "{name}"
+    );
 }
 
 /// The fused method's proposable candidates (scored, sure enough to propose) are the ones its

@@ -22,6 +22,7 @@
 //! object and the tables); [`methods`] names the methods and segmenters; [`cli`] is
 //! `loggrip-edge eval`. docs/evaluation.md has the figures.
 
+pub mod calibration;
 pub mod cli;
 pub mod methods;
 pub mod pipeline;

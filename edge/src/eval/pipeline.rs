@@ -21,6 +21,7 @@ use indicatif::ProgressBar;
 use loggrip_common::graspable::{Grapple, GraspClass};
 use nalgebra::Point3;
 
+use super::calibration::LogShare;
 use super::report::{
     AccuracyReport, BundleReport, EvalReport, HookReport, MethodReport, StageMs, StageTimes,
     WithinSigma, percentile_stat,
@@ -247,24 +248,20 @@ impl SigmaCheck {
     fn report(&self) -> Option<WithinSigma> {
         (self.estimates > 0).then(|| {
             let n = self.estimates as f64;
-            let pct = |k: u64| 100.0 * k as f64 / n;
-            WithinSigma {
-                estimates: self.estimates,
-                radial_pct: pct(self.within_one[0]),
-                axial_pct: pct(self.within_one[1]),
-                vertical_pct: pct(self.within_one[2]),
-                within_two_pct: self.within_two.map(pct),
-                z_rms: self.z_squared.map(|sum| (sum / n).sqrt()),
-                logs: self.per_log.len() as u64,
-                log_weighted_pct: std::array::from_fn(|axis| {
-                    let shares: f64 = self
-                        .per_log
-                        .values()
-                        .map(|(count, within)| within[axis] as f64 / *count as f64)
-                        .sum();
-                    100.0 * shares / self.per_log.len() as f64
-                }),
-            }
+            let per_log = self
+                .per_log
+                .iter()
+                .map(|(&log, &(estimates, within_one))| LogShare {
+                    log,
+                    estimates,
+                    within_one,
+                })
+                .collect();
+            WithinSigma::from_logs(
+                per_log,
+                self.within_two.map(|k| 100.0 * k as f64 / n),
+                self.z_squared.map(|sum| (sum / n).sqrt()),
+            )
         })
     }
 }

@@ -13,7 +13,9 @@
 //!                        "all_candidates"* {estimates, rmse_m, rmse_rad, ...},
 //!                        "machine_frame"* {same keys}, "within_one_sigma"* {estimates,
 //!                        radial_pct, axial_pct, vertical_pct, within_two_pct [3], z_rms [3],
-//!                        logs, log_weighted_pct [3]},
+//!                        logs, log_weighted_pct [3], interval_95_pct [3][2],
+//!                        log_weighted_interval_95_pct [3][2], per_log [{log, estimates,
+//!                        within_one [3]}]},
 //!                        "proposable_within_one_sigma"* {same keys}
 //!                        (methods with a sigma only)}}}
 //! ```
@@ -177,8 +179,9 @@ pub struct HookReport {
     pub logs_left: u64,
 }
 
-/// Calibration of a method's reported uncertainty.
-#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+/// Calibration of a method's reported uncertainty (built by [`WithinSigma::from_logs`]; pooled
+/// over runs by [`super::calibration::pool`]).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct WithinSigma {
     pub estimates: u64,
     pub radial_pct: f64,
@@ -201,6 +204,18 @@ pub struct WithinSigma {
     /// this one counts the logs as the independent draws they are.
     #[serde(default)]
     pub log_weighted_pct: [f64; 3],
+    /// 95 % interval (%, low and high, radial / axial / vertical) of the shares within one
+    /// sigma above (`radial_pct` ...) when the logs are drawn again with replacement (a
+    /// bootstrap over logs): how far other logs could move them.
+    #[serde(default)]
+    pub interval_95_pct: [[f64; 2]; 3],
+    /// The same for `log_weighted_pct`.
+    #[serde(default)]
+    pub log_weighted_interval_95_pct: [[f64; 2]; 3],
+    /// The counts behind the shares, per true log (empty in reports written before they were
+    /// kept). `loggrip-edge calibration` pools them over runs.
+    #[serde(default)]
+    pub per_log: Vec<super::calibration::LogShare>,
 }
 
 /// The result of one `eval` run.
