@@ -301,8 +301,9 @@ fn check_proposable_figures(report: &MethodReport, lines: &[EstimateLine]) {
         .copied()
         .filter(|l| l.proposable && l.error.is_some())
         .collect();
-    // What the lines call proposable passes the method's thresholds; a few that pass them are
-    // held back (a track with too few frames or grips yet).
+    // What the lines call proposable passes the method's thresholds. Some that pass them may
+    // be held back (a track with too few frames or grips yet; in these 24 frames none is since
+    // the contact gap counts: the unit tests of `grip::fused` hold a track back).
     let passing = |l: &&EstimateLine| {
         l.grasp_probability
             .is_some_and(|p| p >= config.min_grasp_probability)
@@ -311,8 +312,6 @@ fn check_proposable_figures(report: &MethodReport, lines: &[EstimateLine]) {
     };
     assert!(proposable.iter().all(passing));
     assert!(fused.iter().filter(|l| l.proposed).all(|l| l.proposable));
-    let held_back = fused.iter().filter(|l| passing(l) && !l.proposable).count();
-    assert!(held_back > 0, "a track's first grips are held back");
     assert!(
         proposable.len() as u64 >= report.frames_with_proposal,
         "every proposal is proposable"

@@ -200,6 +200,23 @@ const SIGMA_FLOOR_M: [f64; 2] = [0.015, 0.005];
 /// radius and axis depth coupled, which the covariance of the fit alone underrates (measured on
 /// the dense pile's second layer, docs/evaluation.md).
 const SIGMA_FLOOR_UNSUPPORTED_M: f64 = 0.08;
+/// Shares of the contact gap, how far a fit held to the ground still ends up from resting on
+/// it (its axis height above the plane less its radius, at the grip), that go into the radial
+/// and the vertical sigma. The fit holds a log on the ground only softly (a 2 cm prior,
+/// `ConeFitConfig::ground_contact_sigma_m`), and a one-sided surface fit trades the radius
+/// against the axis's depth while keeping the top where the points show it: a radius off by d
+/// moves the axis d away from or towards the camera (radially, for a log seen from the side)
+/// and opens a gap of 2 d. So half the gap is radial. A gap also comes from ground that the
+/// local plane fits poorly (bumpy forest floor), or from a log on other logs taken for one on
+/// the ground. The grip's height is the top's, which the points show, so only a tenth goes
+/// into the vertical sigma.
+///
+/// Measured on the calibration worlds (docs/evaluation.md, "Calibration"), before the gap
+/// counted: of the proposable candidates held to the ground, those within 4 cm of resting on
+/// it were 89-90 % within one radial sigma, those 4-6 cm off 6-34 %, those 6-10 cm off 0-22 %;
+/// the vertical tenth brought the vertical share of those worlds, each log weighted equally,
+/// to about 68 % (offline, from the sigmas and gaps of a temporary build).
+const CONTACT_GAP_SHARE: [f64; 2] = [0.5, 0.1];
 /// Uncertainty of an observed end along the axis (m) near the camera...
 const SIGMA_END_M: f64 = 0.03;
 /// ... and the part that grows with the depth noise at the grip's range, as a share of one
@@ -1260,7 +1277,7 @@ fn estimate_instance(
     let Some(grip) = grip_of(
         &whole,
         &fit,
-        contact_checked,
+        ground.as_ref().filter(|_| contact_checked),
         taper_p_wrong,
         model.recent_grips_in_world.make_contiguous(),
         &ctx.camera_in_world,
@@ -1525,10 +1542,12 @@ fn nominal_centre_of_gravity_offset_m(length_m: f64, mean_radius_m: f64, taper: 
 }
 
 /// The grip on the top surface above the centre of gravity, its uncertainty and probability.
+/// `contact`: the ground `fit` rests on, when that contact was checked (else the unsupported
+/// floors hold).
 fn grip_of(
     whole: &LogModel,
     fit: &ConeFit,
-    contact_checked: bool,
+    contact: Option<&GroundPlane>,
     taper_p_wrong: f64,
     earlier_grips_in_world: &[Point3<f64>],
     camera_in_world: &Point3<f64>,
@@ -1600,10 +1619,15 @@ fn grip_of(
             missing / 12.0_f64.sqrt()
         }
     };
-    let [floor_r, floor_v] = if contact_checked {
-        SIGMA_FLOOR_M
-    } else {
-        [SIGMA_FLOOR_UNSUPPORTED_M; 2]
+    let [floor_r, floor_v] = match contact {
+        Some(plane) => {
+            // How far the fit still is from resting on the ground at the grip.
+            let gap = plane.height_m(&axis_point) - fit.radius_at_m(s_cog);
+            let [share_r, share_v] = CONTACT_GAP_SHARE;
+            let [r, v] = SIGMA_FLOOR_M;
+            [r.hypot(share_r * gap), v.hypot(share_v * gap)]
+        }
+        None => [SIGMA_FLOOR_UNSUPPORTED_M; 2],
     };
     let floor_r = floor_r.hypot(RADIAL_DEPTH_SHARE * depth_sigma);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
@@ -2274,14 +2298,14 @@ mod tests {
         // The silhouettes' sign, certain: the seen ends and the taper's spread around the
         // nominal one decide the axial sigma.
         let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
-        let sure = grip_of(&known, &fit, fit.ground_contact, 0.0, &[], &camera, &config).unwrap();
+        let sure = grip_of(&known, &fit, None, 0.0, &[], &camera, &config).unwrap();
         assert!(sure.sigma_m[1] < 0.06, "{:?}", sure.sigma_m);
         // Seen from 12 m instead of 5 m, the depth noise makes the ends and the axis's depth
         // more uncertain.
         let far = grip_of(
             &known,
             &fit,
-            fit.ground_contact,
+            None,
             0.0,
             &[],
             &Point3::new(1.0, -10.0, 2.0),
@@ -2294,7 +2318,7 @@ mod tests {
         assert!(far[0] > 0.11 && near[0] < 0.085, "{far:?} {near:?}");
         // No sign: the model about the middle, the truth a nominal offset to either side.
         let flat = whole_log(&fit, &seen, &config, None).unwrap();
-        let unsure = grip_of(&flat, &fit, fit.ground_contact, 0.5, &[], &camera, &config).unwrap();
+        let unsure = grip_of(&flat, &fit, None, 0.5, &[], &camera, &config).unwrap();
         assert!(unsure.sigma_m[1] >= offset, "{:?}", unsure.sigma_m);
         // Over the proposal's limit (10 cm): such a log waits until its large end is known.
         assert!(
@@ -2305,6 +2329,52 @@ mod tests {
         assert!(sure.sigma_m[1] < config.max_sigma_m[1]);
         // The radial and vertical sigmas do not depend on it.
         assert!((unsure.sigma_m[0] - sure.sigma_m[0]).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_fit_held_to_the_ground_but_not_resting_on_it_is_uncertain_across() {
+        // A 4 m log of radius 0.12 m, its axis 0.3 m up, its large end known, 5 m away.
+        let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.0005);
+        let config = FusedConfig::default();
+        let camera = Point3::new(1.0, -3.0, 2.0);
+        let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
+        let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
+        let plane = |below_axis_m: f64| GroundPlane {
+            normal: Vector3::z(),
+            offset_m: 0.3 - below_axis_m,
+            inliers: 100,
+        };
+        let sigmas = |contact: Option<&GroundPlane>| {
+            grip_of(&known, &fit, contact, 0.0, &[], &camera, &config)
+                .unwrap()
+                .sigma_m
+        };
+        // Resting on the ground (axis one radius up): the contact's floors.
+        let resting = sigmas(Some(&plane(0.12)));
+        assert!(resting[0] < 0.03 && resting[2] < 0.01, "{resting:?}");
+        // 8 cm above it (the points pulled the fit off the prior, or the log lies on others):
+        // half the gap across, a tenth of it up.
+        let floating = sigmas(Some(&plane(0.20)));
+        assert!(
+            (floating[0] - resting[0].hypot(0.04)).abs() < 2e-3,
+            "{floating:?}"
+        );
+        assert!(
+            (floating[2] - resting[2].hypot(0.008)).abs() < 1e-3,
+            "{floating:?}"
+        );
+        // Sunk 8 cm into it alike (to the taper's 0.05 mm at the grip); along the axis nothing
+        // changes.
+        let sunk = sigmas(Some(&plane(0.04)));
+        assert!((sunk[0] - floating[0]).abs() < 1e-4 && (sunk[2] - floating[2]).abs() < 1e-4);
+        assert!((sunk[1] - resting[1]).abs() < 1e-9);
+        // Without a checked contact: the unsupported floor (8 cm), over the proposal's limit.
+        let unsupported = sigmas(None);
+        assert!(
+            unsupported[0] >= SIGMA_FLOOR_UNSUPPORTED_M,
+            "{unsupported:?}"
+        );
+        assert!(unsupported[0] > config.max_sigma_m[0]);
     }
 
     #[test]
