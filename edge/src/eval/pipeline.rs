@@ -220,24 +220,25 @@ pub mod skip {
 #[derive(Clone, Debug, Default)]
 struct SigmaCheck {
     estimates: u64,
-    within_one: [u64; 3],
     within_two: [u64; 3],
     /// Sums of (error / sigma)^2.
     z_squared: [f64; 3],
-    /// Per true log: its estimates and how many fell within one sigma, per axis.
-    per_log: BTreeMap<u16, (u64, [u64; 3])>,
+    /// Per true log: its estimates and how many fell within one sigma, per axis (the shares
+    /// within one sigma come from these).
+    per_log: BTreeMap<u16, LogShare>,
 }
 
 impl SigmaCheck {
     fn add(&mut self, error: &EstimateError, sigma_m: [f64; 3]) {
         self.estimates += 1;
         let errors = [error.radial_m, error.axial_m, error.vertical_m];
-        let log = self.per_log.entry(error.log_id).or_default();
-        log.0 += 1;
+        let log = self.per_log.entry(error.log_id).or_insert(LogShare {
+            log: error.log_id,
+            ..LogShare::default()
+        });
+        log.estimates += 1;
         for (axis, (err, s)) in errors.into_iter().zip(sigma_m).enumerate() {
-            let within = u64::from(err.abs() <= s);
-            log.1[axis] += within;
-            self.within_one[axis] += within;
+            log.within_one[axis] += u64::from(err.abs() <= s);
             self.within_two[axis] += u64::from(err.abs() <= 2.0 * s);
             if s > 0.0 {
                 self.z_squared[axis] += (err / s).powi(2);
@@ -248,17 +249,8 @@ impl SigmaCheck {
     fn report(&self) -> Option<WithinSigma> {
         (self.estimates > 0).then(|| {
             let n = self.estimates as f64;
-            let per_log = self
-                .per_log
-                .iter()
-                .map(|(&log, &(estimates, within_one))| LogShare {
-                    log,
-                    estimates,
-                    within_one,
-                })
-                .collect();
             WithinSigma::from_logs(
-                per_log,
+                self.per_log.values().copied().collect(),
                 self.within_two.map(|k| 100.0 * k as f64 / n),
                 self.z_squared.map(|sum| (sum / n).sqrt()),
             )

@@ -2285,13 +2285,23 @@ mod tests {
         );
     }
 
+    /// A 4 m log of radius 0.12 m along x, its axis 0.3 m up, both ends seen from a camera
+    /// 5 m away: the fit, the default config, the camera and the seen ends.
+    fn four_metre_log_seen_whole() -> (ConeFit, FusedConfig, Point3<f64>, [Point3<f64>; 2]) {
+        let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.0005);
+        let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
+        (
+            fit,
+            FusedConfig::default(),
+            Point3::new(1.0, -3.0, 2.0),
+            seen,
+        )
+    }
+
     #[test]
     fn a_large_end_in_doubt_makes_the_grip_uncertain_along_the_axis() {
         // A 4 m log of radius 0.12 m, both ends seen, its fit's taper about zero.
-        let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.0005);
-        let config = FusedConfig::default();
-        let camera = Point3::new(1.0, -3.0, 2.0);
-        let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
+        let (fit, config, camera, seen) = four_metre_log_seen_whole();
         // A nominal log (0.007 a metre) has its centre of gravity 10-20 cm off the middle.
         let offset = nominal_centre_of_gravity_offset_m(4.0, 0.12, 0.007);
         assert!(offset > 0.1 && offset < 0.2, "{offset}");
@@ -2334,10 +2344,7 @@ mod tests {
     #[test]
     fn a_fit_held_to_the_ground_but_not_resting_on_it_is_uncertain_across() {
         // A 4 m log of radius 0.12 m, its axis 0.3 m up, its large end known, 5 m away.
-        let fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.0005);
-        let config = FusedConfig::default();
-        let camera = Point3::new(1.0, -3.0, 2.0);
-        let seen = [fit.axis_point(-2.0), fit.axis_point(2.0)];
+        let (fit, config, camera, seen) = four_metre_log_seen_whole();
         let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
         let plane = |below_axis_m: f64| GroundPlane {
             normal: Vector3::z(),
