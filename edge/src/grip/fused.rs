@@ -87,8 +87,13 @@ pub struct FusedConfig {
     /// The logs' nominal length (m), used to place an end that has not been seen; `None`: never.
     pub nominal_length_m: Option<f64>,
     /// How far (m) an observed length may fall short of the nominal one and still count as the
-    /// whole log.
+    /// whole log. A log observed shorter than that with both ends seen has an end that is not
+    /// where the log ends (a mask cut short): its centre of gravity is in doubt along the axis
+    /// by half the shortfall.
     pub length_tolerance_m: f64,
+    /// How far (m) a model may run past the nominal length before it is refused as more than
+    /// one log (`too_long`: two logs end to end in one mask, or a log and the ground beyond it).
+    pub max_length_excess_m: f64,
     /// Lowest grasp probability a proposal may have.
     pub min_grasp_probability: f64,
     /// Largest one-sigma uncertainty (radial, axial, vertical; m) a proposal may have.
@@ -148,6 +153,7 @@ impl Default for FusedConfig {
             forget_track_frames: 300,
             nominal_length_m: Some(4.0),
             length_tolerance_m: 0.2,
+            max_length_excess_m: 0.5,
             min_grasp_probability: 0.9,
             max_sigma_m: [0.05, 0.1, 0.05],
             ground_stride_px: 8,
@@ -1265,6 +1271,14 @@ fn estimate_instance(
         .map(|(taper, _)| taper * start_axis.dot(&fit.axis).signum());
     let (cog_taper, taper_p_wrong) =
         centre_of_gravity_taper(prior_taper, taper_p_wrong, fit.taper, fit.taper_sigma());
+    // Logs are bucked to the assortment's length: a model well past it is two logs (or a log
+    // and what lies beyond it) in one mask, and its grip would be between them.
+    if let Some(length) = config.nominal_length_m
+        && fit.s_range_m[1] - fit.s_range_m[0] > length + config.max_length_excess_m
+    {
+        out.skips.add(SkipReason::TooLong);
+        return out;
+    }
     let Some(whole) = whole_log(&fit, &model.seen_ends, &config, cog_taper) else {
         out.skips.add(SkipReason::DegenerateShape);
         return out;
@@ -1609,7 +1623,19 @@ fn grip_of(
     let depth_sigma = config.depth_sigma_at_1m_m * (point - camera_in_world).norm_squared();
     let seen_end = SIGMA_END_M.hypot(END_DEPTH_SHARE * depth_sigma);
     let end_sigma = match whole.ends_seen {
-        [true, true] => seen_end / 2.0_f64.sqrt(),
+        // Both ends seen, yet shorter than a log of the assortment: one of them is not where
+        // the log ends (a mask cut short where the model lost the log, or an occluder taken
+        // for background), and which one is not known. The centre of gravity is then half the
+        // shortfall to one side or the other.
+        [true, true] => {
+            let shortfall = config.nominal_length_m.map_or(0.0, |l| l - length).max(0.0);
+            let in_doubt = if shortfall > config.length_tolerance_m {
+                shortfall / 2.0
+            } else {
+                0.0
+            };
+            (seen_end / 2.0_f64.sqrt()).hypot(in_doubt)
+        }
         [true, false] | [false, true] => seen_end.hypot(SIGMA_LENGTH_M) / 2.0,
         // Neither end: the centre of gravity is somewhere in the unseen part.
         [false, false] => {
@@ -2339,6 +2365,97 @@ mod tests {
         assert!(sure.sigma_m[1] < config.max_sigma_m[1]);
         // The radial and vertical sigmas do not depend on it.
         assert!((unsure.sigma_m[0] - sure.sigma_m[0]).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_log_seen_whole_but_short_of_the_assortment_is_in_doubt_along_the_axis() {
+        // Both ends seen, 4 m: only the seen ends' error along the axis.
+        let (fit, config, camera, seen) = four_metre_log_seen_whole();
+        let whole = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
+        let sure = grip_of(&whole, &fit, None, 0.0, &[], &camera, &config).unwrap();
+        assert!(sure.sigma_m[1] < 0.06, "{:?}", sure.sigma_m);
+        // Both "seen", 3 m of a 4 m assortment (a mask cut short): the centre of gravity is
+        // half a metre to one side or the other, far over the proposal's limit.
+        let mut short = fit;
+        short.s_range_m = [-1.5, 1.5];
+        let short_ends = [short.axis_point(-1.5), short.axis_point(1.5)];
+        let cut = whole_log(&short, &short_ends, &config, Some(0.007)).unwrap();
+        assert_eq!(cut.ends_seen, [true, true]);
+        let doubt = grip_of(&cut, &short, None, 0.0, &[], &camera, &config).unwrap();
+        assert!(doubt.sigma_m[1] >= 0.5, "{:?}", doubt.sigma_m);
+        assert!(doubt.sigma_m[1] > config.max_sigma_m[1]);
+        // Within the length tolerance (3.85 m): no doubt added.
+        let mut near = fit;
+        near.s_range_m = [-1.925, 1.925];
+        let ends = [near.axis_point(-1.925), near.axis_point(1.925)];
+        let nearly = whole_log(&near, &ends, &config, Some(0.007)).unwrap();
+        let fine = grip_of(&nearly, &near, None, 0.0, &[], &camera, &config).unwrap();
+        assert!(
+            (fine.sigma_m[1] - sure.sigma_m[1]).abs() < 0.01,
+            "{:?}",
+            fine.sigma_m
+        );
+        // Without a nominal length nothing is known to be missing.
+        let free = FusedConfig {
+            nominal_length_m: None,
+            ..config
+        };
+        let cut = whole_log(&short, &short_ends, &free, Some(0.007)).unwrap();
+        assert_eq!(cut.ends_seen, [true, true]);
+        let unknown = grip_of(&cut, &short, None, 0.0, &[], &camera, &free).unwrap();
+        assert!(unknown.sigma_m[1] < 0.06, "{:?}", unknown.sigma_m);
+    }
+
+    #[test]
+    fn two_logs_end_to_end_in_one_mask_are_refused_as_too_long() {
+        // Two 4 m logs on one line, 10 cm apart, across the view 6 m ahead; the segmenter
+        // gives them one mask.
+        let yaw = std::f64::consts::FRAC_PI_2;
+        let scene = Scene {
+            intrinsics: intrinsics(),
+            world_from_camera: synthetic::camera_pose(Point3::new(0.0, 0.0, 2.0), 0.0, 0.3),
+            logs: vec![
+                synthetic::log_on_ground(1, (6.0, -2.05), yaw, 4.0, 0.26, 0.3),
+                synthetic::log_on_ground(2, (6.0, 2.05), yaw, 4.0, 0.3, 0.26),
+            ],
+            ground: true,
+        };
+        let k = intrinsics();
+        let mut merged = FusedEstimator::new(FusedConfig::default());
+        let mut apart = FusedEstimator::new(FusedConfig::default());
+        let mut too_long = 0;
+        for frame in 0..8_u32 {
+            let mut rendered = synthetic::render(&scene, u64::from(frame));
+            add_noise(&mut rendered.frame.depth_m, 560.0, u64::from(frame));
+            assert_eq!(rendered.instances.len(), 2, "both logs in view");
+            let pixels: Vec<u32> = rendered
+                .instances
+                .iter()
+                .flat_map(|i| i.pixels.iter().copied())
+                .collect();
+            let one = vec![Instance::from_pixels(0.9, pixels, k.width).expect("mask")];
+            let out = estimate_frame(
+                &mut merged,
+                &rendered.frame,
+                &one,
+                &[Some(track(0, 1, frame))],
+            );
+            assert!(
+                out.estimates.is_empty(),
+                "frame {frame}: {:?}",
+                out.estimates
+            );
+            too_long += out.skips.get(SkipReason::TooLong);
+            // Each log in its own mask is a log.
+            let tracks = vec![Some(track(0, 1, frame)), Some(track(1, 2, frame))];
+            let out = estimate_frame(&mut apart, &rendered.frame, &rendered.instances, &tracks);
+            assert_eq!(out.skips.get(SkipReason::TooLong), 0, "frame {frame}");
+            if frame > 0 {
+                assert_eq!(out.estimates.len(), 2, "frame {frame}: {:?}", out.skips);
+            }
+        }
+        // From the second frame on (the extent counts voxels seen twice).
+        assert!(too_long >= 6, "{too_long}");
     }
 
     #[test]

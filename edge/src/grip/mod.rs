@@ -75,11 +75,14 @@ pub enum SkipReason {
     /// Instance: most of its mask lies inside a better-scored instance's mask (a fragment or a
     /// second detection of the same log).
     DuplicateMask,
+    /// Instance: its model is longer than any log of the assortment (two logs lying end to end,
+    /// or a log and what lies beyond it, in one mask).
+    TooLong,
 }
 
 impl SkipReason {
     /// Every reason, in declaration order.
-    pub const ALL: [Self; 15] = [
+    pub const ALL: [Self; 16] = [
         Self::BadPose,
         Self::BadDepthImage,
         Self::NoValidDepth,
@@ -95,6 +98,7 @@ impl SkipReason {
         Self::GroundLike,
         Self::Uncertain,
         Self::DuplicateMask,
+        Self::TooLong,
     ];
 
     /// Stable snake-case name for reports.
@@ -115,6 +119,7 @@ impl SkipReason {
             Self::GroundLike => "ground_like",
             Self::Uncertain => "uncertain",
             Self::DuplicateMask => "duplicate_mask",
+            Self::TooLong => "too_long",
         }
     }
 
@@ -479,10 +484,7 @@ pub(crate) mod tests {
             a.iter().collect::<Vec<_>>(),
             vec![(SkipReason::BadPose, 1), (SkipReason::EmptyMask, 2)]
         );
-        assert_eq!(
-            SkipReason::ALL.len(),
-            SkipReason::DuplicateMask as usize + 1
-        );
+        assert_eq!(SkipReason::ALL.len(), SkipReason::TooLong as usize + 1);
         assert_eq!(SkipReason::TooFewPoints.to_string(), "too_few_points");
     }
 }
