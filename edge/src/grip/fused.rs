@@ -1265,12 +1265,6 @@ fn estimate_instance(
         return out;
     }
     observe_ends(model, &fit, &kept, input, pose);
-    // The priors' taper is along `start_axis`; the fit may have turned the axis round.
-    let prior_taper = priors
-        .taper
-        .map(|(taper, _)| taper * start_axis.dot(&fit.axis).signum());
-    let (cog_taper, taper_p_wrong) =
-        centre_of_gravity_taper(prior_taper, taper_p_wrong, fit.taper, fit.taper_sigma());
     // Logs are bucked to the assortment's length: a model well past it is two logs (or a log
     // and what lies beyond it) in one mask, and its grip would be between them.
     if let Some(length) = config.nominal_length_m
@@ -1279,6 +1273,12 @@ fn estimate_instance(
         out.skips.add(SkipReason::TooLong);
         return out;
     }
+    // The priors' taper is along `start_axis`; the fit may have turned the axis round.
+    let prior_taper = priors
+        .taper
+        .map(|(taper, _)| taper * start_axis.dot(&fit.axis).signum());
+    let (cog_taper, taper_p_wrong) =
+        centre_of_gravity_taper(prior_taper, taper_p_wrong, fit.taper, fit.taper_sigma());
     let Some(whole) = whole_log(&fit, &model.seen_ends, &config, cog_taper) else {
         out.skips.add(SkipReason::DegenerateShape);
         return out;
