@@ -84,6 +84,13 @@ pub struct FusedConfig {
     pub surface_gate_m: f64,
     /// A track unseen for this many frames is forgotten.
     pub forget_track_frames: u64,
+    /// How far (pixels) a mask grows into the pixels around it that no mask claims and whose
+    /// points lie on the track's model (within the surface gate), once the model is seasoned:
+    /// a learnt segmenter's masks stop short of the log's silhouette (the shipped model's
+    /// cover about 84 % of a log's pixels on the sparse row), which narrows the silhouette
+    /// radius. The growth stops where the points leave the surface (a depth edge). 0: masks as
+    /// they are.
+    pub mask_grow_px: u32,
     /// The logs' nominal length (m), used to place an end that has not been seen; `None`: never.
     pub nominal_length_m: Option<f64>,
     /// How far (m) an observed length may fall short of the nominal one and still count as the
@@ -151,6 +158,7 @@ impl Default for FusedConfig {
             track_switch_m: 0.12,
             surface_gate_m: 0.05,
             forget_track_frames: 300,
+            mask_grow_px: 6,
             nominal_length_m: Some(4.0),
             length_tolerance_m: 0.2,
             max_length_excess_m: 0.5,
@@ -242,8 +250,17 @@ const END_DEPTH_SHARE: f64 = 0.5;
 const RADIAL_DEPTH_SHARE: f64 = 0.2;
 /// Spread of real log lengths around the nominal one (m).
 const SIGMA_LENGTH_M: f64 = 0.05;
-/// How far beyond an end (m) the background must be seen.
-const END_PROBE_M: f64 = 0.25;
+/// How far beyond an end (m) the background is probed: three rows of probes, each across the
+/// middle of the log's visible face.
+const END_PROBES_M: [f64; 3] = [0.15, 0.25, 0.35];
+/// Where across the visible face (in radii from its middle) the probes of a row lie.
+const END_PROBES_ACROSS: [f64; 3] = [-0.5, 0.0, 0.5];
+/// Of the nine probes beyond an end, how many must show background for the frame to count as
+/// a sighting of the end.
+const END_PROBES_BACKGROUND: usize = 6;
+/// Frames that must each show an end before the model takes it as seen: one frame's stereo
+/// hole or mask gap beyond a log is not an end.
+const END_SIGHTINGS: u32 = 2;
 
 #[derive(Clone, Copy, Debug, Default)]
 struct Voxel {
@@ -279,20 +296,33 @@ impl Hasher for VoxelHasher {
 
 type VoxelMap = HashMap<u64, Voxel, BuildHasherDefault<VoxelHasher>>;
 
+/// An end of a log some frames showed, with background beyond it.
+#[derive(Clone, Copy, Debug)]
+struct EndSighting {
+    /// The end's axis point, world frame, as the last sighting placed it.
+    axis_point: Point3<f64>,
+    /// Frames that showed it.
+    frames: u32,
+}
+
 /// One track's evidence.
 #[derive(Clone, Debug, Default)]
 struct TrackModel {
     voxels: VoxelMap,
     last_frame: u64,
-    /// Axis points of ends seen so far (at most 4).
-    seen_ends: Vec<Point3<f64>>,
+    /// Axis points of ends sighted so far (at most 4), each with the frames that showed it.
+    seen_ends: Vec<EndSighting>,
     fit: Option<ConeFit>,
     /// Frames that added points since the map (re)started.
     frames: u32,
     /// Radii measured from the silhouette, one per frame, the last [`SILHOUETTES`].
     silhouette_radii_m: std::collections::VecDeque<f64>,
-    /// Tapers measured from the silhouette (the two halves' radii), likewise.
+    /// Tapers measured from the silhouette (the two halves' radii), likewise, along
+    /// `taper_reference_axis`.
     silhouette_tapers: std::collections::VecDeque<f64>,
+    /// The direction the silhouette tapers are measured along: the fit's axis when the first
+    /// was.
+    taper_reference_axis: Vector3<f64>,
     /// World grip points of the last [`GRIP_HISTORY`] estimates since the map (re)started: their
     /// scatter is uncertainty the fit's covariance does not see (see [`scatter_m`]).
     recent_grips_in_world: std::collections::VecDeque<Point3<f64>>,
@@ -370,7 +400,7 @@ impl TrackModel {
                 // frames do not average out.
                 let se = (1.2533 * sd / n.sqrt()).hypot(SILHOUETTE_TAPER_SYSTEMATIC);
                 p_wrong = normal_cdf(-median.abs() / se);
-                let along = median * canonical_sign(axis);
+                let along = median * canonical_sign(axis, &self.taper_reference_axis);
                 priors.taper = Some(match nominal_taper {
                     Some([size, sigma]) => (along.signum() * size, sigma),
                     None => (along, 0.004),
@@ -387,10 +417,12 @@ impl TrackModel {
     }
 }
 
-/// `+1` or `-1`: the sign that turns `axis` into its canonical direction (positive x, or
-/// positive y along the y axis), so tapers measured along fits of either sign add up.
-fn canonical_sign(axis: &Vector3<f64>) -> f64 {
-    if axis.x > 1e-9 || (axis.x.abs() <= 1e-9 && axis.y >= 0.0) {
+/// `+1` or `-1`: the sign that turns `axis` into the track's reference direction (the axis of
+/// its first silhouette taper), so tapers measured along fits of either sign add up. A fixed
+/// split of directions (positive x, say) would flip for a log lying across it: a fit's axis
+/// along y with an x component of either sign turned the taper's sign from frame to frame.
+fn canonical_sign(axis: &Vector3<f64>, reference: &Vector3<f64>) -> f64 {
+    if axis.dot(reference) >= 0.0 {
         1.0
     } else {
         -1.0
@@ -552,15 +584,25 @@ fn sort16(v: &mut [f64; 16]) {
     );
 }
 
-/// Half the width of `points` across `axis` and the line of sight, measured over the middle of
-/// the log (2nd to 98th percentile, so stray pixels do not widen it): the silhouette radius.
-/// `along` holds each point's position along the fit's axis (`fit.s_of`).
+/// The silhouette radius of `points`: from their width across `axis` and the line of sight over
+/// the middle of the log (2nd to 98th percentile, so stray pixels do not widen it), undoing
+/// what those percentiles and the ground band take off. `along` holds each point's position
+/// along the fit's axis (`fit.s_of`); `resting_on` the ground plane and band when the log rests
+/// on the ground ([`rests_on_ground`]).
+///
+/// A cylinder's silhouette is evenly covered by pixels across its width, so the percentiles
+/// keep 96 % of it. A log that rests on the ground (its lowest points at the ground band) has
+/// also lost the bottom of its silhouette to the band, which drops points less than
+/// `ground_band_m` up: 0.8-1.4 cm of a 16 cm radius seen from 2.5 m up at 5-8 m. Both together
+/// narrowed the radius prior by about 2 cm on the sparse row (docs/evaluation.md), and a fit
+/// one-sided enough to follow the prior puts the axis, and the grip, as much too near.
 fn silhouette_radius_m(
     points: &[Point3<f64>],
     along: &[f64],
     fit: &ConeFit,
     camera_in_world: &Point3<f64>,
     s_window: (f64, f64),
+    resting_on: Option<(&GroundPlane, f64)>,
 ) -> Option<f64> {
     let axis = fit.axis.into_inner();
     let mid = 0.5 * (s_window.0 + s_window.1);
@@ -576,8 +618,151 @@ fn silhouette_radius_m(
         return None;
     }
     let [low, high] = super::quantiles(&mut side, [0.02, 0.98]);
-    let r = 0.5 * (high - low);
+    let half_width = 0.5 * (high - low);
+    let r = match resting_on {
+        Some((plane, band_m)) => {
+            let sight_across = (sight - axis * sight.dot(&axis)).try_normalize(1e-9)?;
+            radius_clipped_by_ground(half_width, &across, &sight_across, &plane.normal, band_m)
+        }
+        None => half_width / 0.96,
+    };
     (r > 0.02 && r < 0.8).then_some(r)
+}
+
+/// Whether `points` reach down to the ground band: a log resting on the ground, whose
+/// silhouette the band clips. Decided once per frame, for all of its silhouettes alike (a
+/// taper from two halves decided apart would take the clip's correction for taper).
+fn rests_on_ground(points: &[Point3<f64>], plane: &GroundPlane, band_m: f64) -> bool {
+    let mut heights: Vec<f64> = points.iter().map(|p| plane.height_m(p)).collect();
+    let [lowest, _] = super::quantiles(&mut heights, [0.02, 0.5]);
+    lowest < band_m + 0.03
+}
+
+/// The radius of a cylinder resting on the ground whose silhouette, less its points under
+/// `band_m` and between the 2nd and 98th percentile across, is `half_width_m` wide on each side
+/// of its middle. In the plane across the axis, with `sight` the unit line of sight and
+/// `across` the unit silhouette direction (both across the axis) and the axis one radius up,
+/// the visible point at `t` across lies `r + t (across . up) - sqrt(r^2 - t^2) (sight . up)` up;
+/// the band removes the silhouette below `t_c` on the side toward the ground, and the
+/// percentiles keep 96 % of the rest.
+fn radius_clipped_by_ground(
+    half_width_m: f64,
+    across: &Vector3<f64>,
+    sight: &Vector3<f64>,
+    up: &Vector3<f64>,
+    band_m: f64,
+) -> f64 {
+    // With the ground side at negative t.
+    let across_up = across.dot(up).abs();
+    let sight_up = sight.dot(up);
+    let kept_width = |r: f64| {
+        let height = |t: f64| r + t * across_up - (r * r - t * t).max(0.0).sqrt() * sight_up;
+        if height(-r) >= band_m {
+            return 2.0 * r;
+        }
+        if height(0.0) <= band_m {
+            return 0.0;
+        }
+        let (mut lo, mut hi) = (-r, 0.0);
+        for _ in 0..40 {
+            let t = 0.5 * (lo + hi);
+            if height(t) > band_m {
+                hi = t;
+            } else {
+                lo = t;
+            }
+        }
+        r - hi
+    };
+    let (mut lo, mut hi) = (0.0, 1.0);
+    for _ in 0..50 {
+        let r = 0.5 * (lo + hi);
+        if 0.48 * kept_width(r) < half_width_m {
+            lo = r;
+        } else {
+            hi = r;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The camera-frame points of the pixels around `instance`'s mask, up to `grow_px` pixels out,
+/// that no mask claims and whose points lie within `gate_m` of `fit`'s surface (and not far
+/// past its ends), grown out from the mask pixel by pixel: the growth stops where the points
+/// leave the surface. Raw depths: the median of [`smoothed_point`] would mix the log's depths
+/// with the background's at the silhouette.
+fn grow_onto_surface(
+    instance: &Instance,
+    labels: &[u16],
+    fit: &ConeFit,
+    gate_m: f64,
+    input: &GripInput<'_>,
+    grow_px: u32,
+) -> Vec<Point3<f64>> {
+    let mut grown = Vec::new();
+    if grow_px == 0 {
+        return grown;
+    }
+    let k = &input.frame.intrinsics;
+    let (w, h) = (k.width, k.height);
+    let world_from_camera = &input.frame.world_from_camera;
+    let [u0, v0, u1, v1] = instance.bbox_px;
+    let (bu0, bv0) = (u0.saturating_sub(grow_px), v0.saturating_sub(grow_px));
+    let (bu1, bv1) = ((u1 + grow_px).min(w - 1), (v1 + grow_px).min(h - 1));
+    if bu1 < bu0 || bv1 < bv0 {
+        return grown;
+    }
+    let bw = (bu1 - bu0 + 1) as usize;
+    let local = |u: u32, v: u32| (v - bv0) as usize * bw + (u - bu0) as usize;
+    let mut visited = vec![false; bw * (bv1 - bv0 + 1) as usize];
+    let mut frontier: Vec<(u32, u32)> = Vec::new();
+    for &p in &instance.pixels {
+        let (u, v) = (p % w, p / w);
+        if (bu0..=bu1).contains(&u) && (bv0..=bv1).contains(&v) {
+            visited[local(u, v)] = true;
+            frontier.push((u, v));
+        }
+    }
+    let [s0, s1] = fit.s_range_m;
+    let mut next = Vec::new();
+    for _ in 0..grow_px {
+        next.clear();
+        for &(u, v) in &frontier {
+            let neighbours = [
+                (u.wrapping_sub(1), v),
+                (u + 1, v),
+                (u, v.wrapping_sub(1)),
+                (u, v + 1),
+            ];
+            for (nu, nv) in neighbours {
+                if !(bu0..=bu1).contains(&nu) || !(bv0..=bv1).contains(&nv) {
+                    continue;
+                }
+                let at = local(nu, nv);
+                if visited[at] {
+                    continue;
+                }
+                visited[at] = true;
+                if labels.get((nv * w + nu) as usize) != Some(&0) {
+                    continue;
+                }
+                let Some(p) = input.cloud.point_at(nu, nv) else {
+                    continue;
+                };
+                let in_world = world_from_camera * p;
+                let s = fit.s_of(&in_world);
+                if fit.residual_m(&in_world).abs() < gate_m && s > s0 - 0.5 && s < s1 + 0.5 {
+                    grown.push(p);
+                    next.push((nu, nv));
+                }
+            }
+        }
+        std::mem::swap(&mut frontier, &mut next);
+        if frontier.is_empty() {
+            break;
+        }
+    }
+    grown
 }
 
 impl TrackModel {
@@ -1123,6 +1308,15 @@ fn estimate_instance(
         out.skips.add(SkipReason::NoDepthUnderMask);
         return out;
     }
+    if let Some(model) = slot.as_ref()
+        && !track.new_track
+        && model.seasoned(&config)
+        && let Some(fit) = &model.fit
+    {
+        let gate = config.surface_gate_m.max(3.0 * fit.residual_sigma_m);
+        let grown = grow_onto_surface(instance, ctx.labels, fit, gate, input, config.mask_grow_px);
+        points.extend(grown.into_iter().step_by(step));
+    }
     let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
         .max(instance.bbox_px[3] - instance.bbox_px[1])
         / 3)
@@ -1202,8 +1396,12 @@ fn estimate_instance(
         let [s0, s1] = fit.s_range_m;
         let mid = 0.5 * (s0 + s1);
         let along: Vec<f64> = kept.iter().map(|p| fit.s_of(p)).collect();
+        let band = ground
+            .as_ref()
+            .filter(|g| !kept.is_empty() && rests_on_ground(&kept, g, config.ground_band_m))
+            .map(|g| (g, config.ground_band_m));
         let silhouette =
-            |window| silhouette_radius_m(&kept, &along, fit, &ctx.camera_in_world, window);
+            |window| silhouette_radius_m(&kept, &along, fit, &ctx.camera_in_world, window, band);
         if let Some(r) = silhouette((mid - 1.0, mid + 1.0)) {
             push_bounded(&mut model.silhouette_radii_m, r, SILHOUETTES);
         }
@@ -1213,7 +1411,10 @@ fn estimate_instance(
         if let (Some(a), Some(b)) = (lower, upper)
             && s1 - s0 > 3.0
         {
-            let taper = (b - a) / 1.75 * canonical_sign(&fit.axis);
+            if model.silhouette_tapers.is_empty() {
+                model.taper_reference_axis = fit.axis.into_inner();
+            }
+            let taper = (b - a) / 1.75 * canonical_sign(&fit.axis, &model.taper_reference_axis);
             push_bounded(&mut model.silhouette_tapers, taper, SILHOUETTES);
         }
     }
@@ -1279,7 +1480,13 @@ fn estimate_instance(
         .map(|(taper, _)| taper * start_axis.dot(&fit.axis).signum());
     let (cog_taper, taper_p_wrong) =
         centre_of_gravity_taper(prior_taper, taper_p_wrong, fit.taper, fit.taper_sigma());
-    let Some(whole) = whole_log(&fit, &model.seen_ends, &config, cog_taper) else {
+    let seen_ends: Vec<Point3<f64>> = model
+        .seen_ends
+        .iter()
+        .filter(|e| e.frames >= END_SIGHTINGS)
+        .map(|e| e.axis_point)
+        .collect();
+    let Some(whole) = whole_log(&fit, &seen_ends, &config, cog_taper) else {
         out.skips.add(SkipReason::DegenerateShape);
         return out;
     };
@@ -1380,7 +1587,10 @@ fn certain(e: &GripEstimate, config: &FusedConfig) -> bool {
 }
 
 /// Records the ends of `fit` that this frame shows: inside the image, reached by this frame's
-/// points, with background (farther than the log) just beyond.
+/// points, with background (farther than the log) beyond. Nine probes look beyond each end,
+/// over the middle of the face the camera sees; most of them must show background and none
+/// something nearer than the log (which may hide the end). An end counts as seen once
+/// [`END_SIGHTINGS`] frames showed it.
 fn observe_ends(
     model: &mut TrackModel,
     fit: &ConeFit,
@@ -1390,10 +1600,8 @@ fn observe_ends(
 ) {
     let k = &input.frame.intrinsics;
     let camera_from_world = world_from_camera.inverse();
+    let camera_in_world = Point3::from(world_from_camera.translation.vector);
     let axis = fit.axis.into_inner();
-    let Some(up) = up_perpendicular(&axis) else {
-        return;
-    };
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for p in frame_points {
         let s = fit.s_of(p);
@@ -1414,39 +1622,65 @@ fn observe_ends(
         if !reached {
             continue;
         }
-        let top = fit.axis_point(end) + up * fit.radius_at_m(end);
-        let probe = fit.axis_point(end + outward * END_PROBE_M) + up * fit.radius_at_m(end);
-        let (top_c, probe_c) = (camera_from_world * top, camera_from_world * probe);
-        let (Some(top_px), Some(probe_px)) = (k.project(&top_c), k.project(&probe_c)) else {
+        let centre = fit.axis_point(end);
+        let to_camera = camera_in_world - centre;
+        let Some(facing) = (to_camera - axis * to_camera.dot(&axis)).try_normalize(1e-9) else {
             continue;
         };
-        if !(inside(top_px) && inside(probe_px)) {
+        let across = axis.cross(&facing);
+        let radius = fit.radius_at_m(end);
+        let (mut background, mut probes) = (0, 0);
+        let mut hidden = false;
+        'probes: for along in END_PROBES_M {
+            for side in END_PROBES_ACROSS {
+                let probe =
+                    centre + axis * (outward * along) + facing * radius + across * (side * radius);
+                let probe_c = camera_from_world * probe;
+                let Some(px) = k.project(&probe_c).filter(|&px| inside(px)) else {
+                    // Beyond the image: the end is not in view.
+                    hidden = true;
+                    break 'probes;
+                };
+                probes += 1;
+                match input
+                    .cloud
+                    .point_at(px.0.round() as u32, px.1.round() as u32)
+                {
+                    Some(p) if p.z > probe_c.z + 0.15 => background += 1,
+                    // Something in front of where the log would go on may hide it.
+                    Some(p) if p.z < probe_c.z - 0.1 => {
+                        hidden = true;
+                        break 'probes;
+                    }
+                    // The log going on, or no depth (sky, a stereo hole): no evidence.
+                    _ => {}
+                }
+            }
+        }
+        if hidden || probes < END_PROBES_M.len() * END_PROBES_ACROSS.len() {
             continue;
         }
-        let (u, v) = (probe_px.0.round() as u32, probe_px.1.round() as u32);
-        let background = match input.cloud.point_at(u, v) {
-            Some(p) => p.z > probe_c.z + 0.15,
-            // No depth beyond the end: sky, or a stereo hole; not evidence either way.
-            None => false,
-        };
-        if !background {
+        if background < END_PROBES_BACKGROUND {
             continue;
         }
-        let seen = fit.axis_point(end);
         if let Some(near) = model
             .seen_ends
             .iter_mut()
-            .find(|e| (fit.s_of(e) - end).abs() < 0.3)
+            .find(|e| (fit.s_of(&e.axis_point) - end).abs() < 0.3)
         {
-            *near = seen;
+            near.axis_point = centre;
+            near.frames += 1;
         } else if model.seen_ends.len() < 4 {
-            model.seen_ends.push(seen);
+            model.seen_ends.push(EndSighting {
+                axis_point: centre,
+                frames: 1,
+            });
         }
     }
     // An end the model has grown past was an occlusion, not an end.
     let [s0, s1] = fit.s_range_m;
     model.seen_ends.retain(|e| {
-        let s = fit.s_of(e);
+        let s = fit.s_of(&e.axis_point);
         s > s0 - 0.15 && s < s1 + 0.15
     });
 }
@@ -1931,6 +2165,80 @@ mod tests {
         assert!(estimator.fused_voxels(TrackId(1)) <= FusedConfig::default().max_voxels_per_log);
         assert!(estimator.fused_voxels(TrackId(1)) > 100);
         assert_eq!(estimator.tracked_logs(), 1);
+    }
+
+    #[test]
+    fn a_mask_cut_short_of_its_log_sees_no_end_where_the_log_goes_on() {
+        // A 4 m log broadside, 4.5 m ahead, wholly in view; a segmenter's mask covers only its
+        // 2.6 m at +y (a model's mask that stops short, as on the unorganized pile).
+        let log =
+            synthetic::log_on_ground(1, (4.5, 0.0), std::f64::consts::FRAC_PI_2, 4.0, 0.26, 0.3);
+        let k = intrinsics();
+        let mut whole = FusedEstimator::new(FusedConfig::default());
+        let mut cut = FusedEstimator::new(FusedConfig::default());
+        let mut last = ([false, false], [false, false]);
+        for frame in 0..8_u32 {
+            let (f, instances, tracks) = view(&[log], frame);
+            assert_eq!(instances.len(), 1);
+            if let Some(e) = estimate_frame(&mut whole, &f, &instances, &tracks)
+                .estimates
+                .first()
+            {
+                last.0 = e.log_model.expect("model").ends_seen;
+            }
+            let pose = f.world_from_camera;
+            let kept: Vec<u32> = instances[0]
+                .pixels
+                .iter()
+                .copied()
+                .filter(|&p| {
+                    let (u, v) = (p % k.width, p / k.width);
+                    let z = f64::from(f.depth_m[p as usize]);
+                    (pose * k.unproject(f64::from(u), f64::from(v), z)).y > -0.6
+                })
+                .collect();
+            let short = vec![Instance::from_pixels(0.9, kept, k.width).expect("mask")];
+            if let Some(e) = estimate_frame(&mut cut, &f, &short, &tracks)
+                .estimates
+                .first()
+            {
+                let m = e.log_model.expect("model");
+                // The cut end is at -y; ends_seen is [small, large] and the large end is at +y.
+                assert!(m.small_end.y < m.large_end.y, "{m:?}");
+                assert!(
+                    !m.ends_seen[0],
+                    "frame {frame}: a cut taken for an end: {m:?}"
+                );
+                last.1 = m.ends_seen;
+            }
+        }
+        assert_eq!(last.0, [true, true], "the whole log's ends");
+        assert_eq!(last.1, [false, true], "the cut log's ends");
+    }
+
+    #[test]
+    fn a_silhouette_clipped_by_the_ground_band_gives_the_whole_radius() {
+        // A cylinder of radius r resting on the ground along x, seen from 2.5 m up and 6 m
+        // (8 m) away: sampled evenly across its silhouette, the points over the 6 cm band have
+        // a 2nd-98th percentile half width of 0.1433 m (0.1397 m) for r = 0.16, and 0.0821 m
+        // for r = 0.10 at 6 m (a numerical integration, docs/evaluation.md).
+        let up = Vector3::z();
+        for (distance_m, r, half_width) in [
+            (6.0, 0.16, 0.1433),
+            (8.0, 0.16, 0.1397),
+            (6.0, 0.10, 0.0821),
+        ] {
+            let sight = (Vector3::new(0.0, distance_m, r - 2.5)).normalize();
+            let across = Vector3::x().cross(&sight).normalize();
+            let radius = radius_clipped_by_ground(half_width, &across, &sight, &up, 0.06);
+            assert!(
+                (radius - r).abs() < 0.002,
+                "{distance_m} m, r {r}: {radius}"
+            );
+            // Unclipped (a band at the ground itself), only the percentiles' 4 %.
+            let unclipped = radius_clipped_by_ground(0.96 * r, &across, &sight, &up, 0.0);
+            assert!((unclipped - r).abs() < 1e-3, "{unclipped}");
+        }
     }
 
     /// Renders `logs` seen from 2 m up, 0.35 rad down, with stereo-like noise; every visible log
