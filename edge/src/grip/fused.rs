@@ -6,7 +6,9 @@
 //!    frame and again around each log (a heightfield is only locally flat).
 //! 2. **Mask and depth consistency**: mask points on the ground (within `ground_band_m`) or far
 //!    above it are dropped; a detection with too few points raised above the ground is flat
-//!    (a road or ground patch) and is skipped as [`SkipReason::GroundLike`].
+//!    (a road or ground patch) and is skipped as [`SkipReason::GroundLike`]. Once a track is
+//!    seasoned its mask also grows (`mask_grow_px`) into unclaimed pixels on the model's
+//!    surface, up to the log's depth edges: a learnt segmenter's masks stop short of them.
 //! 3. **Fusion over time**: every tracked log's points go, in the world frame (through the
 //!    frame's pose), into the track's voxel map: bounded (`max_voxels_per_log`), each voxel a
 //!    running mean whose weight is capped (so it follows a slowly drifting pose), voxels not seen
@@ -14,8 +16,8 @@
 //!    (the tracker switched logs) restarts the map.
 //! 4. **Whole-log model**: a truncated cone ([`super::cone_fit`]) fitted to the fused points,
 //!    warm-started from the last fit, with the ground contact prior when the log rests on the
-//!    ground. Each end is *seen* once a frame showed it inside the image with background (not
-//!    the log, not an occluder) beyond it; an unseen end is placed at the nominal log length
+//!    ground. Each end is *seen* once two frames showed it inside the image with background
+//!    (not the log, not an occluder) beyond it; an unseen end is placed at the nominal log length
 //!    (`nominal_length_m`, the assortment length the harvester bucks to) from the seen one.
 //! 5. **Grip point**: on the top surface above the model's centre of gravity (METHOD.md), with its
 //!    one-sigma uncertainty along radial / axial / vertical from the fit's covariance (and at
