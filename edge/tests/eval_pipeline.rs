@@ -133,7 +133,9 @@ fn each_experiment_gives_finite_numbers_in_the_issues_shape() {
 #[test]
 fn estimate_lines_recompute_the_figures() {
     let path = std::env::temp_dir().join(format!("loggrip-eval-{}.jsonl", std::process::id()));
-    let mut a = args("sim:dense", 24);
+    // 60 frames: since 6d1181f the first 24 (a world of their own: `--frames` sets the drive)
+    // give the fused method no proposal; 60 give it 7.
+    let mut a = args("sim:dense", 60);
     a.estimates = Some(path.clone());
     let report = evaluate_args(&a).expect("eval runs");
     let text = std::fs::read_to_string(&path).expect("estimates file");
