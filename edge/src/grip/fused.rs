@@ -1400,7 +1400,7 @@ fn estimate_instance(
         let along: Vec<f64> = kept.iter().map(|p| fit.s_of(p)).collect();
         let band = ground
             .as_ref()
-            .filter(|g| !kept.is_empty() && rests_on_ground(&kept, g, config.ground_band_m))
+            .filter(|g| rests_on_ground(&kept, g, config.ground_band_m))
             .map(|g| (g, config.ground_band_m));
         let silhouette =
             |window| silhouette_radius_m(&kept, &along, fit, &ctx.camera_in_world, window, band);
@@ -1631,7 +1631,7 @@ fn observe_ends(
         };
         let across = axis.cross(&facing);
         let radius = fit.radius_at_m(end);
-        let (mut background, mut probes) = (0, 0);
+        let mut background = 0;
         let mut hidden = false;
         'probes: for along in END_PROBES_M {
             for side in END_PROBES_ACROSS {
@@ -1643,7 +1643,6 @@ fn observe_ends(
                     hidden = true;
                     break 'probes;
                 };
-                probes += 1;
                 match input
                     .cloud
                     .point_at(px.0.round() as u32, px.1.round() as u32)
@@ -1659,10 +1658,7 @@ fn observe_ends(
                 }
             }
         }
-        if hidden || probes < END_PROBES_M.len() * END_PROBES_ACROSS.len() {
-            continue;
-        }
-        if background < END_PROBES_BACKGROUND {
+        if hidden || background < END_PROBES_BACKGROUND {
             continue;
         }
         if let Some(near) = model
@@ -2223,7 +2219,7 @@ mod tests {
         // A cylinder of radius r resting on the ground along x, seen from 2.5 m up and 6 m
         // (8 m) away: sampled evenly across its silhouette, the points over the 6 cm band have
         // a 2nd-98th percentile half width of 0.1433 m (0.1397 m) for r = 0.16, and 0.0821 m
-        // for r = 0.10 at 6 m (a numerical integration, docs/evaluation.md).
+        // for r = 0.10 at 6 m (`python3 docs/scripts/silhouette_clip.py`).
         let up = Vector3::z();
         for (distance_m, r, half_width) in [
             (6.0, 0.16, 0.1433),
