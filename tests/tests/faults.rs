@@ -1843,9 +1843,13 @@ fn take_signed_control(
 
 /// The edge's frame rate in the flood test: one this 2-core machine holds with half a core to
 /// spare, so that a drop measures the flood and not the machine. The sparse experiment's own
-/// 13.5 Hz is CPU-bound here; at 6 Hz the test build's edge took 90-100 % of a core before the
-/// flood, and one CI run on a slow phase saw 6.0 Hz fall to 4.5 Hz during it.
-const FLOOD_RATE_HZ: &str = "3";
+/// 13.5 Hz is CPU-bound here. Most of the test build's edge CPU is the simulator rendering its
+/// frames (the camera's stand-in, not the edge's work): at 6 Hz it took 90-100 % of a core
+/// before the flood and one CI run saw 6.0 Hz fall to 4.5 Hz during it; at 3 Hz, once the
+/// renderer had shadows and stereo noise, 91 % before and 121 % during, and one CI run's
+/// controller command got no reply within 5 s. At 2 Hz the simulator leaves the edge, the
+/// flood's sender and the router room on two cores.
+const FLOOD_RATE_HZ: &str = "2";
 
 /// The edge's frame rate (over status periods that began 1.5 s in) and its CPU share (of one
 /// core) over a window of `length`, while `body` runs at its start.
@@ -1900,26 +1904,38 @@ fn tally(results: &[(Forgery, Option<&'static str>)]) -> Tally {
 }
 
 /// Sends the controller's signed `RequestControl` at 2, 5 and 8 s after `from`; the latency of
-/// each acceptance, in ms.
+/// each acceptance in ms, `None` for one that got no reply within 5 s (the test fails on it
+/// after it has printed the flood's figures).
 fn legit_during(
     rt: &tokio::runtime::Runtime,
     wire: &Wire,
     anna: &Mutex<Operator>,
     edge: &mut Logged,
     from: Instant,
-) -> Vec<f64> {
+) -> Vec<Option<f64>> {
     let mut latencies = Vec::new();
     for at_s in [2, 5, 8] {
         edge.idle((from + Duration::from_secs(at_s)).saturating_duration_since(Instant::now()));
         let (_, bytes) = anna.lock().unwrap().next(Action::RequestControl);
         let sent = Instant::now();
-        let (at, reply) = rt
-            .block_on(wire.query(bytes, Duration::from_secs(5)))
-            .expect("the controller's command got no reply during the flood");
-        assert_eq!(outcome(&reply), "Accepted", "{reply:?}");
-        latencies.push((at.duration_since(sent).as_secs_f64() * 1e4).round() / 10.0);
+        let reply = rt.block_on(wire.query(bytes, Duration::from_secs(5)));
+        if let Some((_, reply)) = &reply {
+            assert_eq!(outcome(reply), "Accepted", "{reply:?}");
+        }
+        latencies.push(
+            reply.map(|(at, _)| (at.duration_since(sent).as_secs_f64() * 1e4).round() / 10.0),
+        );
     }
     latencies
+}
+
+/// Every one of the controller's commands during the flood was accepted within 2 s.
+fn assert_prompt(legit_ms: &[Option<f64>]) {
+    let prompt = legit_ms.iter().all(|l| l.is_some_and(|ms| ms <= 2000.0));
+    assert!(
+        prompt,
+        "the controller's commands during the flood (ms; None: no reply in 5 s): {legit_ms:?}"
+    );
 }
 
 /// The flood test's figures line.
@@ -1928,7 +1944,7 @@ fn print_flood(
     t: &Tally,
     a: &Audit,
     (before, during): (&Load, &Load),
-    legit_ms: &[f64],
+    legit_ms: &[Option<f64>],
     t0: Instant,
 ) {
     println!(
@@ -1936,7 +1952,7 @@ fn print_flood(
          kind {:?}; {} accepted, {} grips started; frame rate {:.1} Hz before ({} status \
          periods), {:.1} Hz during ({}), {:.0} %; edge CPU {:.0} % of a core before, {:.0} % \
          during; the controller's signed RequestControl during the flood accepted in \
-         {legit_ms:?} ms (test {:.0} s)",
+         [{}] ms (test {:.0} s)",
         sending.as_secs_f64(),
         sent as f64 / sending.as_secs_f64(),
         t.replies,
@@ -1951,6 +1967,11 @@ fn print_flood(
         100.0 * during.fps / before.fps.max(f64::MIN_POSITIVE),
         100.0 * before.cpu,
         100.0 * during.cpu,
+        legit_ms
+            .iter()
+            .map(|l| l.map_or_else(|| "no reply".to_owned(), |ms| format!("{ms}")))
+            .collect::<Vec<_>>()
+            .join(", "),
         t0.elapsed().as_secs_f64(),
     );
 }
@@ -2048,7 +2069,7 @@ fn a_flood_of_invalid_commands_neither_moves_the_crane_nor_slows_the_edge() {
         "the crane moved:\n{}",
         edge.text()
     );
-    assert!(legit_ms.iter().all(|&l| l <= 2000.0), "{legit_ms:?}");
+    assert_prompt(&legit_ms);
     assert!(
         before.periods >= 3 && during.periods >= 5,
         "too few status periods: {}, {}",
