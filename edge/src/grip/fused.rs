@@ -339,6 +339,15 @@ const SILHOUETTES: usize = 40;
 /// the ONNX model (docs/evaluation.md), while the spread over the frames alone made such a
 /// median look certain (`taper_p_wrong` 0.00).
 const SILHOUETTE_TAPER_SYSTEMATIC: f64 = 0.002;
+/// Sigma (m) of the radius prior from three or more silhouettes. It is far tighter than the
+/// silhouettes' own scatter (0.8 cm from frame to frame on the log below): the prior is one
+/// term against the fit's up to 1000 surface points, each weighted by the fit's residual
+/// variance, so at 1.5 cm the points decided the radius, and a one-sided surface fit's radius
+/// is biased low where the mask covers only part of the face. On the sparse row with the
+/// model's masks the silhouettes gave 0.163 m (mean of 205 frames; the log's true mean 0.159
+/// m) and the fit 0.125 m, its grip 6 cm too near (docs/evaluation.md); at 1.5 mm the radius
+/// follows the silhouettes and the surface places the axis.
+const SILHOUETTE_RADIUS_SIGMA_M: f64 = 0.0015;
 /// Grip estimates a track keeps for their scatter.
 const GRIP_HISTORY: usize = 10;
 /// Grips (a frame's own included) from which their scatter is measured.
@@ -389,7 +398,11 @@ impl TrackModel {
             let at = ((r.len() - 1) as f64 * 0.75).round() as usize;
             // One or two silhouettes: wider (either may be occluded). The fit checks ground
             // contact against this radius; a contact taken without it is not trusted.
-            let sigma_m = if r.len() >= 3 { 0.015 } else { 0.025 };
+            let sigma_m = if r.len() >= 3 {
+                SILHOUETTE_RADIUS_SIGMA_M
+            } else {
+                0.025
+            };
             priors.radius_m = Some((r[at], sigma_m));
             if self.silhouette_tapers.len() >= 3 {
                 let mut t: Vec<f64> = self.silhouette_tapers.iter().copied().collect();
@@ -1384,26 +1397,32 @@ fn estimate_instance(
             model.reset();
         }
     }
-    // Points off a seasoned model's surface are another log's: they stay out of the map.
-    match &model.fit {
+    // Points off a seasoned model's surface are another log's: they stay out of the map, and
+    // out of the silhouette (which decides the radius: `SILHOUETTE_RADIUS_SIGMA_M`).
+    let on_surface = match &model.fit {
         Some(fit) if model.seasoned(&config) => {
             let gate = config.surface_gate_m.max(3.0 * fit.residual_sigma_m);
             points.clear();
             points.extend(kept.iter().filter(|p| fit.residual_m(p).abs() < gate));
             model.add(points, frame_index, &config);
+            true
         }
-        _ => model.add(&kept, frame_index, &config),
-    }
+        _ => {
+            model.add(&kept, frame_index, &config);
+            false
+        }
+    };
     if let Some(fit) = &model.fit {
         let [s0, s1] = fit.s_range_m;
         let mid = 0.5 * (s0 + s1);
-        let along: Vec<f64> = kept.iter().map(|p| fit.s_of(p)).collect();
+        let shown: &[Point3<f64>] = if on_surface { points } else { &kept };
+        let along: Vec<f64> = shown.iter().map(|p| fit.s_of(p)).collect();
         let band = ground
             .as_ref()
             .filter(|g| rests_on_ground(&kept, g, config.ground_band_m))
             .map(|g| (g, config.ground_band_m));
         let silhouette =
-            |window| silhouette_radius_m(&kept, &along, fit, &ctx.camera_in_world, window, band);
+            |window| silhouette_radius_m(shown, &along, fit, &ctx.camera_in_world, window, band);
         if let Some(r) = silhouette((mid - 1.0, mid + 1.0)) {
             push_bounded(&mut model.silhouette_radii_m, r, SILHOUETTES);
         }
