@@ -18,6 +18,7 @@ pub mod grip;
 pub mod link;
 pub mod pipeline;
 pub mod recording;
+pub mod replies;
 pub mod ros2;
 pub mod run;
 pub mod segment;

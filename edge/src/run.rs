@@ -406,6 +406,12 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("declaring the command queryable {command_key}"))?;
+    let replier = crate::replies::Replier::spawn(
+        zenoh::key_expr::KeyExpr::try_from(command_key.clone())
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| format!("the command key {command_key}"))?,
+    )
+    .context("starting the command reply thread")?;
     let heartbeat_key = keys.key(Channel::OperatorHeartbeat);
     let heartbeats = session
         .declare_subscriber(heartbeat_key.clone())
@@ -458,13 +464,15 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 tracing::info!("Ctrl-C: stopping");
                 break;
             }
-            query = commands.recv_async() => {
+            // Replies leave on their own thread (crate::replies): a client that reads them
+            // slowly must not hold this loop, and while the replies wait no command is taken.
+            query = commands.recv_async(), if replier.has_room() => {
                 let Ok(query) = query else { break };
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                 let response = authority.handle_command_bytes(&bytes, Instant::now());
                 audit.command(&bytes, &response.reply);
                 let reply = link.seal_reply(response.reply)?;
-                if let Err(e) = query.reply(command_key.clone(), reply).await {
+                if let Err(e) = replier.send(query, reply) {
                     tracing::warn!("command reply not sent: {e}");
                 }
                 carry_out(&mut link, &mut producer, &mut audit, response.effects).await?;
@@ -579,6 +587,15 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
     }
     audit.close();
+    let replies = tokio::task::spawn_blocking(move || replier.finish())
+        .await
+        .context("the command reply thread")?;
+    if replies.is_none() {
+        tracing::warn!(
+            "command replies still waiting for the network after {:?}; not sent",
+            crate::replies::FLUSH_TIMEOUT
+        );
+    }
     tracing::info!(frames, skipped, bytes_sent = link.bytes_sent, "edge done");
     for (channel, t) in link.traffic() {
         tracing::info!(
