@@ -82,10 +82,13 @@ pub fn router() -> (Proc, String) {
     (proc, ep)
 }
 
-/// A child process that is killed when dropped.
+/// A child process that is killed when dropped. Its stdout and stderr are read as it writes
+/// them: a child whose pipe filled (64 KiB on Linux) while nobody read it would stop at its next
+/// log line, a router among them, and hold every process behind it.
 pub struct Proc {
     name: String,
     child: Option<Child>,
+    readers: Option<[std::thread::JoinHandle<Vec<u8>>; 2]>,
 }
 
 impl Proc {
@@ -95,12 +98,19 @@ impl Proc {
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .env("RUST_LOG", "info,zenoh=warn,zenoh_transport=warn");
-        let child = cmd
+        let mut child = cmd
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        let stdout = child.stdout.take().expect("piped stdout");
+        let stderr = child.stderr.take().expect("piped stderr");
+        let readers = [
+            read_all(name, "stdout", stdout),
+            read_all(name, "stderr", stderr),
+        ];
         Self {
             name: name.to_owned(),
             child: Some(child),
+            readers: Some(readers),
         }
     }
 
@@ -120,7 +130,17 @@ impl Proc {
                 }
             }
         }
-        let out = child.wait_with_output().expect("collect output");
+        let status = child.wait().expect("collect the exit status");
+        let [stdout, stderr] = self
+            .readers
+            .take()
+            .expect("readers present")
+            .map(|r| r.join().unwrap_or_default());
+        let out = Output {
+            status,
+            stdout,
+            stderr,
+        };
         assert!(
             start.elapsed() < limit,
             "{} ran past its {limit:?} deadline\nstdout:\n{}\nstderr:\n{}",
@@ -130,6 +150,22 @@ impl Proc {
         );
         out
     }
+}
+
+/// A thread that reads `pipe` of the child `name` to its end.
+fn read_all(
+    name: &str,
+    which: &str,
+    mut pipe: impl std::io::Read + Send + 'static,
+) -> std::thread::JoinHandle<Vec<u8>> {
+    std::thread::Builder::new()
+        .name(format!("{name} {which}"))
+        .spawn(move || {
+            let mut buf = Vec::new();
+            let _ = pipe.read_to_end(&mut buf);
+            buf
+        })
+        .expect("spawn a pipe reader")
 }
 
 impl Drop for Proc {

@@ -1848,8 +1848,9 @@ fn take_signed_control(
 /// before the flood and one CI run saw 6.0 Hz fall to 4.5 Hz during it; at 3 Hz, once the
 /// renderer had shadows and stereo noise, 91 % before and 121 % during, and one CI run's
 /// controller command got no reply within 5 s. At 2 Hz the simulator leaves the edge, the
-/// flood's sender and the router room on two cores; the test still failed once at 2 Hz with
-/// the edge stalled rather than busy (docs/reliability.md, "Open").
+/// flood's sender and the router room on two cores. The test failed once more at 2 Hz with the
+/// edge stalled rather than busy: its loop waited on command replies, which zenoh sends with the
+/// query's `Block`; they now leave on a thread of their own (`loggrip_edge::replies`).
 const FLOOD_RATE_HZ: &str = "2";
 
 /// The edge's frame rate (over status periods that began 1.5 s in) and its CPU share (of one
