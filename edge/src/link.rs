@@ -1,6 +1,7 @@
 //! The edge's side of Zenoh: one publisher per channel, the liveliness token, and the protocol
 //! sender that stamps every message. The pipeline never sees this module; `run` hands it
-//! finished messages.
+//! finished messages. Command replies and events leave through the [`Outbox`]'s thread, so
+//! that no slow reader can hold the caller's loop.
 
 use anyhow::Context as _;
 use loggrip_common::protocol::edge_to_operator::{
@@ -10,6 +11,8 @@ use loggrip_common::protocol::keys::{Channel, MachineKeys};
 use loggrip_common::protocol::operator_to_edge::CommandReply;
 use loggrip_common::protocol::{Sender, SessionEpoch, WireMessage, unix_now_ns};
 
+use crate::outbox::{EventKind, Outbox};
+
 /// What the edge publishes on, for one machine.
 pub struct EdgeLink {
     keys: MachineKeys,
@@ -17,7 +20,8 @@ pub struct EdgeLink {
     status: zenoh::pubsub::Publisher<'static>,
     detections: zenoh::pubsub::Publisher<'static>,
     candidates: zenoh::pubsub::Publisher<'static>,
-    events: zenoh::pubsub::Publisher<'static>,
+    /// Command replies and events; `None` once [`EdgeLink::finish_outbox`] took it.
+    outbox: Option<Outbox>,
     camera: zenoh::pubsub::Publisher<'static>,
     cloud: zenoh::pubsub::Publisher<'static>,
     _alive: zenoh::liveliness::LivelinessToken,
@@ -48,6 +52,11 @@ impl EdgeLink {
         let detections = publisher(Channel::Detections).await?;
         let candidates = publisher(Channel::Candidates).await?;
         let events = publisher(Channel::Events).await?;
+        let command_key = keys.key(Channel::Command);
+        let reply_key = zenoh::key_expr::KeyExpr::try_from(command_key.clone())
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| format!("the command key {command_key}"))?;
+        let outbox = Outbox::spawn(reply_key, events).context("starting the edge's outbox")?;
         let camera = publisher(Channel::CameraJpeg).await?;
         let cloud = publisher(Channel::Cloud).await?;
         let alive_key = keys.key(Channel::Alive);
@@ -63,7 +72,7 @@ impl EdgeLink {
             status,
             detections,
             candidates,
-            events,
+            outbox: Some(outbox),
             camera,
             cloud,
             _alive: alive,
@@ -104,7 +113,6 @@ impl EdgeLink {
             Channel::Status => &self.status,
             Channel::Detections => &self.detections,
             Channel::Candidates => &self.candidates,
-            Channel::Events => &self.events,
             Channel::CameraJpeg => &self.camera,
             Channel::Cloud => &self.cloud,
             other => anyhow::bail!("the edge does not publish envelopes on {other:?}"),
@@ -116,11 +124,35 @@ impl EdgeLink {
             .with_context(|| format!("publishing on {}", self.keys.key(channel)))
     }
 
-    /// Seals a command reply as the next message of this edge (it travels as a query reply).
-    pub fn seal_reply(&mut self, reply: CommandReply) -> anyhow::Result<Vec<u8>> {
+    fn outbox(&mut self) -> anyhow::Result<&mut Outbox> {
+        self.outbox.as_mut().context("the edge's outbox is closed")
+    }
+
+    /// Seals a command reply as the next message of this edge and queues it as the reply to
+    /// `query`; never waits.
+    pub fn reply(&mut self, query: zenoh::query::Query, reply: CommandReply) -> anyhow::Result<()> {
         let bytes = self.sender.encode(reply, unix_now_ns())?;
         self.count(Channel::Command, bytes.len());
-        Ok(bytes)
+        self.outbox()?
+            .reply(query, bytes)
+            .context("queueing a command reply")
+    }
+
+    /// Whether the outbox has room for another command's reply and events (see
+    /// [`Outbox::takes_commands`]).
+    pub fn takes_commands(&self) -> bool {
+        self.outbox.as_ref().is_some_and(Outbox::takes_commands)
+    }
+
+    /// Rejection events dropped so far because the outbox was full.
+    pub fn dropped_rejections(&self) -> u64 {
+        self.outbox.as_ref().map_or(0, Outbox::dropped_rejections)
+    }
+
+    /// Takes the outbox, to let what it holds leave before the session closes
+    /// ([`Outbox::finish`], which blocks).
+    pub fn finish_outbox(&mut self) -> Option<Outbox> {
+        self.outbox.take()
     }
 
     pub async fn status(&mut self, s: EdgeStatus) -> anyhow::Result<()> {
@@ -135,8 +167,19 @@ impl EdgeLink {
         self.put(Channel::Candidates, c).await
     }
 
+    /// Queues an event; waits only when the outbox is full and the event is essential.
     pub async fn event(&mut self, e: EdgeEvent) -> anyhow::Result<()> {
-        self.put(Channel::Events, e).await
+        let kind = if matches!(e, EdgeEvent::CommandRejected { .. }) {
+            EventKind::Rejection
+        } else {
+            EventKind::Essential
+        };
+        let bytes = self.sender.encode(e, unix_now_ns())?;
+        self.count(Channel::Events, bytes.len());
+        self.outbox()?
+            .event(bytes, kind)
+            .await
+            .context("queueing an event")
     }
 
     pub async fn camera(&mut self, c: CameraFrame) -> anyhow::Result<()> {

@@ -406,12 +406,6 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("declaring the command queryable {command_key}"))?;
-    let replier = crate::replies::Replier::spawn(
-        zenoh::key_expr::KeyExpr::try_from(command_key.clone())
-            .map_err(|e| anyhow::anyhow!("{e}"))
-            .with_context(|| format!("the command key {command_key}"))?,
-    )
-    .context("starting the command reply thread")?;
     let heartbeat_key = keys.key(Channel::OperatorHeartbeat);
     let heartbeats = session
         .declare_subscriber(heartbeat_key.clone())
@@ -464,16 +458,15 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 tracing::info!("Ctrl-C: stopping");
                 break;
             }
-            // Replies leave on their own thread (crate::replies): a client that reads them
-            // slowly must not hold this loop, and while the replies wait no command is taken.
-            query = commands.recv_async(), if replier.has_room() => {
+            // Replies and events leave on the outbox's thread (crate::outbox): a client that
+            // reads them slowly must not hold this loop; while they wait no command is taken.
+            query = commands.recv_async(), if link.takes_commands() => {
                 let Ok(query) = query else { break };
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                 let response = authority.handle_command_bytes(&bytes, Instant::now());
                 audit.command(&bytes, &response.reply);
-                let reply = link.seal_reply(response.reply)?;
-                if let Err(e) = replier.send(query, reply) {
-                    tracing::warn!("command reply not sent: {e}");
+                if let Err(e) = link.reply(query, response.reply) {
+                    tracing::warn!("command reply not sent: {e:#}");
                 }
                 carry_out(&mut link, &mut producer, &mut audit, response.effects).await?;
             }
@@ -518,6 +511,12 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
                 }
                 if let Some(e) = audit.failure() {
                     issues.push(format!("audit log not written: {e}"));
+                }
+                let dropped = link.dropped_rejections();
+                if dropped > 0 {
+                    issues.push(format!(
+                        "{dropped} rejection events not published so far: the link was congested"
+                    ));
                 }
                 let status = EdgeStatus {
                     mode: authority.mode(),
@@ -587,15 +586,6 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
         }
     }
     audit.close();
-    let replies = tokio::task::spawn_blocking(move || replier.finish())
-        .await
-        .context("the command reply thread")?;
-    if replies.is_none() {
-        tracing::warn!(
-            "command replies still waiting for the network after {:?}; not sent",
-            crate::replies::FLUSH_TIMEOUT
-        );
-    }
     tracing::info!(frames, skipped, bytes_sent = link.bytes_sent, "edge done");
     for (channel, t) in link.traffic() {
         tracing::info!(
@@ -606,8 +596,19 @@ pub async fn run(args: RunArgs) -> anyhow::Result<()> {
             t.bytes as f64 / frames.max(1) as f64
         );
     }
-    // Let the last events leave before the liveliness token goes with the link: subscribers
-    // that stop at "offline" would otherwise miss them.
+    // Let the last replies and events leave before the liveliness token goes with the link:
+    // subscribers that stop at "offline" would otherwise miss them.
+    if let Some(outbox) = link.finish_outbox() {
+        let sent = tokio::task::spawn_blocking(move || outbox.finish())
+            .await
+            .context("the edge's outbox thread")?;
+        if sent.is_none() {
+            tracing::warn!(
+                "replies and events still waiting for the network after {:?}: not sent",
+                crate::outbox::FLUSH_TIMEOUT
+            );
+        }
+    }
     tokio::time::sleep(Duration::from_millis(100)).await;
     drop(link);
     session

@@ -1850,7 +1850,8 @@ fn take_signed_control(
 /// controller command got no reply within 5 s. At 2 Hz the simulator leaves the edge, the
 /// flood's sender and the router room on two cores. The test failed once more at 2 Hz with the
 /// edge stalled rather than busy: its loop waited on command replies, which zenoh sends with the
-/// query's `Block`; they now leave on a thread of their own (`loggrip_edge::replies`).
+/// query's `Block`, and on the `CommandRejected` event of each (also `Block`); both now leave on
+/// a thread of their own (`loggrip_edge::outbox`).
 const FLOOD_RATE_HZ: &str = "2";
 
 /// The edge's frame rate (over status periods that began 1.5 s in) and its CPU share (of one
