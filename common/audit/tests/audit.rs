@@ -5,8 +5,8 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::sync::OnceLock;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{OnceLock, PoisonError, RwLock, RwLockReadGuard};
 use std::time::{Duration, Instant};
 
 use loggrip_audit::{
@@ -15,6 +15,16 @@ use loggrip_audit::{
 };
 use proptest::prelude::*;
 use serde_json::{Value, json};
+
+/// Held (read) by every test that opens a log, and (write) around each `spawn` of the kill
+/// test: a child forked while another test holds a log open shares that file's lock until its
+/// `exec`, and a reopen in that moment failed with `Locked` (once in CI). `spawn` returns after
+/// the `exec`, so no test opens a log while a child could still hold one of its locks.
+static FORK: RwLock<()> = RwLock::new(());
+
+fn no_fork() -> RwLockReadGuard<'static, ()> {
+    FORK.read().unwrap_or_else(PoisonError::into_inner)
+}
 
 /// A fresh directory under the system temp dir, removed on drop.
 struct TempDir(PathBuf);
@@ -104,6 +114,7 @@ fn forged_line(seq: u64, prev: &RecordHash, kind: &str) -> Vec<u8> {
 
 #[test]
 fn round_trip_counts_kinds_and_head() {
+    let _fork = no_fork();
     let dir = TempDir::new("round-trip");
     let (path, refs, bytes) = sample(&dir);
     assert_eq!(refs.len(), 22);
@@ -151,6 +162,7 @@ fn round_trip_counts_kinds_and_head() {
 
 #[test]
 fn edited_body_is_a_hash_mismatch_at_that_line() {
+    let _fork = no_fork();
     let dir = TempDir::new("edit-body");
     let (_, _, mut bytes) = sample(&dir);
     let at = bytes
@@ -175,6 +187,7 @@ fn edited_body_is_a_hash_mismatch_at_that_line() {
 
 #[test]
 fn edited_hash_is_a_hash_mismatch() {
+    let _fork = no_fork();
     let dir = TempDir::new("edit-hash");
     let (_, _, bytes) = sample(&dir);
     let mut lines = lines(&bytes);
@@ -188,6 +201,7 @@ fn edited_hash_is_a_hash_mismatch() {
 
 #[test]
 fn upper_case_hash_is_not_accepted() {
+    let _fork = no_fork();
     let dir = TempDir::new("upper");
     let (_, _, bytes) = sample(&dir);
     let mut lines = lines(&bytes);
@@ -205,6 +219,7 @@ fn upper_case_hash_is_not_accepted() {
 
 #[test]
 fn deleted_middle_record_is_detected_at_the_following_line() {
+    let _fork = no_fork();
     let dir = TempDir::new("delete");
     let (_, _, bytes) = sample(&dir);
     let mut lines = lines(&bytes);
@@ -223,6 +238,7 @@ fn deleted_middle_record_is_detected_at_the_following_line() {
 
 #[test]
 fn deleted_first_record_is_detected_at_line_one() {
+    let _fork = no_fork();
     let dir = TempDir::new("delete-first");
     let (_, _, bytes) = sample(&dir);
     let lines = lines(&bytes);
@@ -239,6 +255,7 @@ fn deleted_first_record_is_detected_at_line_one() {
 
 #[test]
 fn swapped_records_are_detected_at_the_first_swapped_line() {
+    let _fork = no_fork();
     let dir = TempDir::new("swap");
     let (_, _, bytes) = sample(&dir);
     let mut lines = lines(&bytes);
@@ -256,6 +273,7 @@ fn swapped_records_are_detected_at_the_first_swapped_line() {
 
 #[test]
 fn record_from_another_log_breaks_the_link() {
+    let _fork = no_fork();
     let dir = TempDir::new("foreign");
     let (_, _, bytes) = sample(&dir);
     let other = dir.join("other.log");
@@ -280,6 +298,7 @@ fn record_from_another_log_breaks_the_link() {
 
 #[test]
 fn run_must_start_with_open() {
+    let _fork = no_fork();
     let forged = forged_line(0, &RecordHash::ZERO, "command");
     let report = verify_bytes(&forged);
     assert_eq!(
@@ -308,6 +327,7 @@ fn run_must_start_with_open() {
 
 #[test]
 fn cut_at_a_line_boundary_is_intact_but_unclosed_and_fails_the_head() {
+    let _fork = no_fork();
     let dir = TempDir::new("cut-line");
     let (_, refs, bytes) = sample(&dir);
     let kept = lines(&bytes)[..10].concat();
@@ -326,6 +346,7 @@ fn cut_at_a_line_boundary_is_intact_but_unclosed_and_fails_the_head() {
 
 #[test]
 fn cut_mid_line_is_a_torn_tail() {
+    let _fork = no_fork();
     let dir = TempDir::new("cut-mid");
     let (_, refs, bytes) = sample(&dir);
     let mut kept = lines(&bytes)[..10].concat();
@@ -353,6 +374,7 @@ fn cut_mid_line_is_a_torn_tail() {
 
 #[test]
 fn appended_garbage_is_a_bad_line() {
+    let _fork = no_fork();
     let dir = TempDir::new("garbage");
     let (_, _, mut bytes) = sample(&dir);
     bytes.extend_from_slice(b"hello, auditor\n");
@@ -373,6 +395,7 @@ fn appended_garbage_is_a_bad_line() {
 
 #[test]
 fn empty_file_and_missing_file() {
+    let _fork = no_fork();
     let report = verify_bytes(b"");
     assert_eq!(report.problem, Some(Problem::Empty));
     assert!(!report.exit_ok());
@@ -385,6 +408,7 @@ fn empty_file_and_missing_file() {
 
 #[test]
 fn create_or_append_recovers_a_torn_tail() {
+    let _fork = no_fork();
     let dir = TempDir::new("recover");
     let path = dir.join("audit.log");
     let refs = write_run(&path, "loggrip-edge", 10, false); // killed: no close
@@ -430,6 +454,7 @@ fn create_or_append_recovers_a_torn_tail() {
 
 #[test]
 fn create_or_append_refuses_a_tampered_log_and_leaves_it_alone() {
+    let _fork = no_fork();
     let dir = TempDir::new("refuse");
     let (path, _, mut bytes) = sample(&dir);
     let at = bytes
@@ -474,6 +499,7 @@ fn create_or_append_refuses_a_tampered_log_and_leaves_it_alone() {
 
 #[test]
 fn reopen_after_close_starts_a_new_run_chained_to_it() {
+    let _fork = no_fork();
     let dir = TempDir::new("reopen");
     let (path, refs, _) = sample(&dir);
     let mut log = AuditLog::create_or_append(&path, identity("loggrip-operator")).expect("reopen");
@@ -507,6 +533,7 @@ fn reopen_after_close_starts_a_new_run_chained_to_it() {
 
 #[test]
 fn reopen_after_crash_records_the_unclosed_run() {
+    let _fork = no_fork();
     let dir = TempDir::new("crash");
     let path = dir.join("audit.log");
     let refs = write_run(&path, "loggrip-edge", 3, false);
@@ -532,6 +559,7 @@ fn reopen_after_crash_records_the_unclosed_run() {
 
 #[test]
 fn empty_or_torn_only_file_starts_over_with_record_zero() {
+    let _fork = no_fork();
     let dir = TempDir::new("empty");
     for (name, content) in [
         ("empty.log", &b""[..]),
@@ -555,6 +583,7 @@ fn empty_or_torn_only_file_starts_over_with_record_zero() {
 
 #[test]
 fn a_second_writer_is_locked_out() {
+    let _fork = no_fork();
     let dir = TempDir::new("lock");
     let path = dir.join("audit.log");
     let log = AuditLog::create_or_append(&path, identity("a")).expect("first");
@@ -568,6 +597,7 @@ fn a_second_writer_is_locked_out() {
 
 #[test]
 fn bad_appends_are_refused_and_write_nothing() {
+    let _fork = no_fork();
     let dir = TempDir::new("refusals");
     let path = dir.join("audit.log");
     let mut log = AuditLog::create_or_append(&path, identity("loggrip-edge")).expect("open");
@@ -629,6 +659,7 @@ fn bad_appends_are_refused_and_write_nothing() {
 #[test]
 fn new_log_is_private() {
     use std::os::unix::fs::PermissionsExt;
+    let _fork = no_fork();
     let dir = TempDir::new("mode");
     let path = dir.join("audit.log");
     AuditLog::create_or_append(&path, identity("loggrip-edge")).expect("create");
@@ -638,6 +669,7 @@ fn new_log_is_private() {
 
 #[test]
 fn head_round_trips_through_text() {
+    let _fork = no_fork();
     let dir = TempDir::new("head-text");
     let (path, refs, _) = sample(&dir);
     let typed: RecordRef = refs[21].to_string().parse().expect("parses");
@@ -696,6 +728,7 @@ fn kill_9_mid_write_loses_at_most_the_record_in_flight() {
     let exe = std::env::current_exe().expect("test binary");
     let mut before = 0;
     for round in 0..KILLS {
+        let spawning = FORK.write().unwrap_or_else(PoisonError::into_inner);
         let mut child = Command::new(&exe)
             .args(["--exact", CHILD_TEST, "--nocapture", "--test-threads=1"])
             .env(CHILD_ENV, &path)
@@ -703,6 +736,7 @@ fn kill_9_mid_write_loses_at_most_the_record_in_flight() {
             .stderr(Stdio::inherit())
             .spawn()
             .expect("spawn child");
+        drop(spawning);
         let deadline = Instant::now() + Duration::from_mins(1);
         while count_lines(&path) < before + MIN_RECORDS {
             assert!(Instant::now() < deadline, "child too slow");
@@ -766,6 +800,7 @@ fn kill_9_mid_write_loses_at_most_the_record_in_flight() {
 fn sample_bytes() -> &'static [u8] {
     static BYTES: OnceLock<Vec<u8>> = OnceLock::new();
     BYTES.get_or_init(|| {
+        let _fork = no_fork();
         let dir = TempDir::new("prop");
         let path = dir.join("audit.log");
         write_run(&path, "loggrip-edge", 10, true);
