@@ -332,23 +332,27 @@ async fn carry_out(
     for directive in &effects.crane {
         audit.directive(directive);
     }
-    for event in effects.events {
-        tracing::info!("event: {event:?}");
+    // The feed and the crane are told before the events are queued: an essential event waits
+    // when the outbox is full (crate::outbox), and a hold must not wait behind it.
+    for event in &effects.events {
         if let EdgeEvent::ChoicesChanged {
             selected_track,
             rejected_tracks,
-        } = &event
+        } = event
         {
             producer.choose(Choices {
                 selected_track: *selected_track,
                 rejected_tracks: rejected_tracks.iter().copied().collect(),
             });
         }
-        link.event(event).await?;
     }
     for directive in effects.crane {
         tracing::info!("crane: {directive:?}");
         producer.steer(directive);
+    }
+    for event in effects.events {
+        tracing::info!("event: {event:?}");
+        link.event(event).await?;
     }
     Ok(())
 }
