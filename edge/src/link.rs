@@ -106,9 +106,15 @@ impl EdgeLink {
         self.sender.epoch()
     }
 
-    async fn put<M: WireMessage>(&mut self, channel: Channel, body: M) -> anyhow::Result<()> {
+    /// Stamps `body` as this edge's next message and counts it under `channel`.
+    fn seal<M: WireMessage>(&mut self, channel: Channel, body: M) -> anyhow::Result<Vec<u8>> {
         let bytes = self.sender.encode(body, unix_now_ns())?;
         self.count(channel, bytes.len());
+        Ok(bytes)
+    }
+
+    async fn put<M: WireMessage>(&mut self, channel: Channel, body: M) -> anyhow::Result<()> {
+        let bytes = self.seal(channel, body)?;
         let publisher = match channel {
             Channel::Status => &self.status,
             Channel::Detections => &self.detections,
@@ -131,8 +137,7 @@ impl EdgeLink {
     /// Seals a command reply as the next message of this edge and queues it as the reply to
     /// `query`; never waits.
     pub fn reply(&mut self, query: zenoh::query::Query, reply: CommandReply) -> anyhow::Result<()> {
-        let bytes = self.sender.encode(reply, unix_now_ns())?;
-        self.count(Channel::Command, bytes.len());
+        let bytes = self.seal(Channel::Command, reply)?;
         self.outbox()?
             .reply(query, bytes)
             .context("queueing a command reply")
@@ -174,8 +179,7 @@ impl EdgeLink {
         } else {
             EventKind::Essential
         };
-        let bytes = self.sender.encode(e, unix_now_ns())?;
-        self.count(Channel::Events, bytes.len());
+        let bytes = self.seal(Channel::Events, e)?;
         self.outbox()?
             .event(bytes, kind)
             .await

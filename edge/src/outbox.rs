@@ -233,7 +233,7 @@ mod tests {
                 .unwrap();
             events.push(sample.payload().to_bytes().into_owned());
         }
-        // In the order queued: the events keep theirs behind the replies.
+        // In the order queued: the essential event, queued last, arrives last.
         assert_eq!(events.last().unwrap(), b"mode");
         assert_eq!(outbox.dropped_rejections(), 0);
         assert_eq!(

@@ -16,7 +16,7 @@ use loggrip_audit::{
 use proptest::prelude::*;
 use serde_json::{Value, json};
 
-/// Held (read) by every test that opens a log, and (write) around each `spawn` of the kill
+/// Held (read) by every test that writes a log, and (write) around each `spawn` of the kill
 /// test: a child forked while another test holds a log open shares that file's lock until its
 /// `exec`, and a reopen in that moment failed with `Locked` (once in CI). `spawn` returns after
 /// the `exec`, so no test opens a log while a child could still hold one of its locks.
@@ -298,7 +298,6 @@ fn record_from_another_log_breaks_the_link() {
 
 #[test]
 fn run_must_start_with_open() {
-    let _fork = no_fork();
     let forged = forged_line(0, &RecordHash::ZERO, "command");
     let report = verify_bytes(&forged);
     assert_eq!(
@@ -395,7 +394,6 @@ fn appended_garbage_is_a_bad_line() {
 
 #[test]
 fn empty_file_and_missing_file() {
-    let _fork = no_fork();
     let report = verify_bytes(b"");
     assert_eq!(report.problem, Some(Problem::Empty));
     assert!(!report.exit_ok());
