@@ -348,6 +348,19 @@ const SILHOUETTE_TAPER_SYSTEMATIC: f64 = 0.002;
 /// m) and the fit 0.125 m, its grip 6 cm too near (docs/evaluation.md); at 1.5 mm the radius
 /// follows the silhouettes and the surface places the axis.
 const SILHOUETTE_RADIUS_SIGMA_M: f64 = 0.0015;
+/// A mask pixel whose depth lies this many depth sigmas (at its neighbours' median depth) from
+/// that median is not on the log ([`smoothed_point`]). A learnt segmenter's mask runs a pixel
+/// or two onto what lies beyond a log's edge, and a median of the mask's depths around such a
+/// pixel puts it on the log, just outside its true silhouette or past its end. Background
+/// behind a log lies 0.3 m or more beyond its edge from the machine's camera height; the depth
+/// noise of one pixel about the median of its neighbours is under one sigma (half its variance
+/// is shared by the stereo matcher's blocks). On the unorganized run with the model's masks
+/// the proposals of log 16, whose masks ran on past its end, went from 9 at 0.165 m radial
+/// RMSE to 5 at 0.017 m; the other logs' moved by millimetres (docs/evaluation.md).
+const DEPTH_JUMP_SIGMAS: f64 = 3.0;
+/// The least depth jump (m) that takes a mask pixel off the log: near the camera the depth
+/// sigma is millimetres, and a log's own curvature spans centimetres across the window.
+const DEPTH_JUMP_MIN_M: f64 = 0.2;
 /// Grip estimates a track keeps for their scatter.
 const GRIP_HISTORY: usize = 10;
 /// Grips (a frame's own included) from which their scatter is measured.
@@ -464,13 +477,16 @@ fn normal_cdf(x: f64) -> f64 {
 /// depths around it (a 7 x 7 window sampled every other pixel) that lie under the same mask:
 /// stereo depth noise runs along the rays, and on a curved surface a fit to raw points is
 /// biased by about sigma^2 / (2 r) (4 cm on a 15 cm log at 5 m); the median also drops flying
-/// pixels. `None` without depth.
+/// pixels. `None` without depth, and for a pixel whose own depth lies more than
+/// [`DEPTH_JUMP_SIGMAS`] depth sigmas (`depth_sigma_at_1m_m` times the depth squared), and at
+/// least [`DEPTH_JUMP_MIN_M`], from that median.
 fn smoothed_point(
     cloud: &DepthCloud<'_>,
     labels: &[u16],
     label: u16,
     pixel: u32,
     width: u32,
+    depth_sigma_at_1m_m: f64,
 ) -> Option<Point3<f64>> {
     let (u, v) = (pixel % width, pixel / width);
     let centre = cloud.point_at(u, v)?;
@@ -516,6 +532,13 @@ fn smoothed_point(
     } else {
         0.5 * (window[n / 2 - 1] + upper)
     };
+    // A pixel whose own depth is far from its mask neighbours' sees past the log (a mask that
+    // runs onto the background beyond its edge) or something in front of it: the median would
+    // put it on the log, just outside its silhouette.
+    let jump_limit_m = (DEPTH_JUMP_SIGMAS * depth_sigma_at_1m_m * z * z).max(DEPTH_JUMP_MIN_M);
+    if (centre.z - z).abs() > jump_limit_m {
+        return None;
+    }
     Some(Point3::from(centre.coords * (z / centre.z)))
 }
 
@@ -1313,11 +1336,16 @@ fn estimate_instance(
     }
     let label = label_of(index);
     points.clear();
-    points.extend(
-        pixels
-            .iter()
-            .filter_map(|&p| smoothed_point(&input.cloud, ctx.labels, label, p, w)),
-    );
+    points.extend(pixels.iter().filter_map(|&p| {
+        smoothed_point(
+            &input.cloud,
+            ctx.labels,
+            label,
+            p,
+            w,
+            config.depth_sigma_at_1m_m,
+        )
+    }));
     if points.is_empty() {
         out.without_depth = true;
         out.skips.add(SkipReason::NoDepthUnderMask);
@@ -2182,6 +2210,95 @@ mod tests {
         assert!(estimator.fused_voxels(TrackId(1)) <= FusedConfig::default().max_voxels_per_log);
         assert!(estimator.fused_voxels(TrackId(1)) > 100);
         assert_eq!(estimator.tracked_logs(), 1);
+    }
+
+    /// `instance`'s mask grown by `px` pixels in every direction (a square), within the image.
+    fn dilated(instance: &Instance, px: u32, k: &CameraIntrinsics) -> Instance {
+        let mut pixels = Vec::new();
+        for &p in &instance.pixels {
+            let (u, v) = (p % k.width, p / k.width);
+            for vv in v.saturating_sub(px)..=(v + px).min(k.height - 1) {
+                for uu in u.saturating_sub(px)..=(u + px).min(k.width - 1) {
+                    pixels.push(vv * k.width + uu);
+                }
+            }
+        }
+        Instance::from_pixels(instance.score, pixels, k.width).expect("mask")
+    }
+
+    #[test]
+    fn a_mask_run_past_the_logs_edges_does_not_widen_it() {
+        // A 4 m log broadside, 4.5 m ahead; the segmenter's mask runs 3 pixels past its edges
+        // all round, onto the ground behind it and in front of it (a learnt model's mask).
+        let log =
+            synthetic::log_on_ground(1, (4.5, 0.0), std::f64::consts::FRAC_PI_2, 4.0, 0.26, 0.3);
+        let true_radius_m = 0.5 * (0.13 + 0.15);
+        let k = intrinsics();
+        let config = FusedConfig::default();
+        let mut estimator = FusedEstimator::new(config);
+        let mut radii = Vec::new();
+        for frame in 0..12_u32 {
+            let (f, instances, tracks) = view(&[log], frame);
+            assert_eq!(instances.len(), 1);
+            let wide = dilated(&instances[0], 3, &k);
+            // The pixels added above the log's top see the ground 0.8 m behind it: off the log.
+            let cloud = cloud_of(&f);
+            let labels: Vec<u16> = {
+                let mut l = vec![0; k.pixel_count()];
+                for &p in &wide.pixels {
+                    l[p as usize] = 1;
+                }
+                l
+            };
+            let mut in_mask = vec![false; k.pixel_count()];
+            for &p in &instances[0].pixels {
+                in_mask[p as usize] = true;
+            }
+            let at = |u: u32, v: u32| in_mask[(v * k.width + u) as usize];
+            // Added pixels with the log 4 rows below them, there and 4 columns to either side
+            // (so not beside its ends, where the ground lies about as far as the log).
+            let added_above = wide.pixels.iter().copied().filter(|&p| {
+                let (u, v) = (p % k.width, p / k.width);
+                !in_mask[p as usize]
+                    && u >= 4
+                    && u + 4 < k.width
+                    && v + 4 < k.height
+                    && at(u, v + 4)
+                    && at(u - 4, v + 4)
+                    && at(u + 4, v + 4)
+            });
+            let mut above = 0;
+            for p in added_above {
+                above += 1;
+                let (u, v) = (p % k.width, p / k.width);
+                let log_depth_m = cloud.depth_at((v + 4) * k.width + u).unwrap_or(0.0);
+                let smoothed =
+                    smoothed_point(&cloud, &labels, 1, p, k.width, config.depth_sigma_at_1m_m);
+                // Dropped, or left where its own depth puts it: not on the log.
+                assert!(
+                    smoothed.is_none_or(|q| q.z > log_depth_m + 0.3),
+                    "frame {frame}: pixel ({u}, {v}) beyond the log's top taken onto it: \
+                     {smoothed:?}, the log {log_depth_m} m"
+                );
+            }
+            assert!(
+                above > 50,
+                "frame {frame}: {above} pixels added above the log"
+            );
+            if let Some(e) = estimate_frame(&mut estimator, &f, &[wide], &tracks)
+                .estimates
+                .first()
+            {
+                let m = e.log_model.expect("model");
+                radii.push(0.5 * (m.small_radius_m + m.large_radius_m));
+            }
+        }
+        assert!(radii.len() >= 6, "{radii:?}");
+        let last = &radii[radii.len() - 4..];
+        assert!(
+            last.iter().all(|r| (r - true_radius_m).abs() < 0.01),
+            "radii with the mask run 3 pixels past the log (true {true_radius_m} m): {radii:?}"
+        );
     }
 
     #[test]
