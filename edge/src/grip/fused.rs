@@ -356,7 +356,8 @@ const SILHOUETTE_RADIUS_SIGMA_M: f64 = 0.0015;
 /// noise of one pixel about the median of its neighbours is under one sigma (half its variance
 /// is shared by the stereo matcher's blocks). On the unorganized run with the model's masks
 /// the proposals of log 16, whose masks ran on past its end, went from 9 at 0.165 m radial
-/// RMSE to 5 at 0.017 m; the other logs' moved by millimetres (docs/evaluation.md).
+/// RMSE to 5 at 0.017 m; the other logs' errors moved by a centimetre or less
+/// (docs/evaluation.md).
 const DEPTH_JUMP_SIGMAS: f64 = 3.0;
 /// The least depth jump (m) that takes a mask pixel off the log: near the camera the depth
 /// sigma is millimetres, and a log's own curvature spans centimetres across the window.
