@@ -26,8 +26,8 @@ MODEL = pathlib.Path(__file__).resolve().parents[2] / "models" / "logseg-v1.onnx
 
 
 def model_masks(rgb, model, min_score=0.4):
-    """Yields (score, mask) for each candidate over `min_score` (no suppression: the best
-    overlap with the log is taken, which the suppression keeps)."""
+    """Yields (score, mask) for each candidate over `min_score`, without the edge's
+    suppression: the caller compares the candidate that overlaps the log most."""
     height, width = rgb.shape[:2]
     session = ort.InferenceSession(str(model))
     inp = session.get_inputs()[0]

@@ -2244,23 +2244,21 @@ mod tests {
             let wide = dilated(&instances[0], 3, &k);
             // The pixels added above the log's top see the ground 0.8 m behind it: off the log.
             let cloud = cloud_of(&f);
-            let labels: Vec<u16> = {
-                let mut l = vec![0; k.pixel_count()];
-                for &p in &wide.pixels {
-                    l[p as usize] = 1;
+            let grid = |mask: &Instance| {
+                let mut labels = vec![0_u16; k.pixel_count()];
+                for &p in &mask.pixels {
+                    labels[p as usize] = 1;
                 }
-                l
+                labels
             };
-            let mut in_mask = vec![false; k.pixel_count()];
-            for &p in &instances[0].pixels {
-                in_mask[p as usize] = true;
-            }
-            let at = |u: u32, v: u32| in_mask[(v * k.width + u) as usize];
+            let labels = grid(&wide);
+            let in_mask = grid(&instances[0]);
+            let at = |u: u32, v: u32| in_mask[(v * k.width + u) as usize] == 1;
             // Added pixels with the log 4 rows below them, there and 4 columns to either side
             // (so not beside its ends, where the ground lies about as far as the log).
             let added_above = wide.pixels.iter().copied().filter(|&p| {
                 let (u, v) = (p % k.width, p / k.width);
-                !in_mask[p as usize]
+                in_mask[p as usize] == 0
                     && u >= 4
                     && u + 4 < k.width
                     && v + 4 < k.height
@@ -2272,7 +2270,9 @@ mod tests {
             for p in added_above {
                 above += 1;
                 let (u, v) = (p % k.width, p / k.width);
-                let log_depth_m = cloud.depth_at((v + 4) * k.width + u).unwrap_or(0.0);
+                let log_depth_m = cloud
+                    .depth_at((v + 4) * k.width + u)
+                    .expect("depth on the log");
                 let smoothed =
                     smoothed_point(&cloud, &labels, 1, p, k.width, config.depth_sigma_at_1m_m);
                 // Dropped, or left where its own depth puts it: not on the log.
