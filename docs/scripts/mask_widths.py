@@ -6,9 +6,11 @@ The model is run with ONNX Runtime as the edge runs it (models/README.md: letter
 `sigmoid(coefficients . prototypes) > 0.5` sampled bilinearly at each frame pixel's centre,
 inside the instance's box); the instance that overlaps the log most is compared. Widths are the
 2nd to 98th percentile across the true mask's main axis, in pixels, in eight slices from the
-log's one end in the image to its other.
+log's one end in the image to its other, and where the model's upper and lower edges lie against
+the true ones (how far down the image; upper and lower across the log's main axis).
 
-Reproduces the figures of docs/evaluation.md ("A mask pixel that sees past the log"):
+Reproduces the figures of docs/evaluation.md ("A mask pixel that sees past the log", "Masks
+grown 12 pixels across a log"):
 
     loggrip-edge sim export --scenario unorganized --frames 80 --out /tmp/unorg80
     python3 docs/scripts/mask_widths.py /tmp/unorg80 79 11
@@ -94,6 +96,9 @@ def main():
     centre = points.mean(0)
     _, _, vt = np.linalg.svd(points - centre, full_matrices=False)
     along_axis, across_axis = vt[0], vt[1]
+    # Across the log pointing down the image, so its low side is the log's upper edge.
+    if across_axis[1] < 0:
+        across_axis = -across_axis
 
     def coordinates(m):
         ys, xs = np.nonzero(m)
@@ -106,13 +111,20 @@ def main():
     ends = [centre + along_axis * edges[0], centre + along_axis * edges[-1]]
     print(f"slices from image point {ends[0].round()} to {ends[1].round()} (u, v)")
     for k in range(8):
-        width = []
+        sides = []
         for along, across in ((true_along, true_across), (model_along, model_across)):
             sel = (along >= edges[k]) & (along < edges[k + 1])
-            width.append(np.ptp(np.percentile(across[sel], [2, 98])) if sel.sum() > 20 else 0.0)
+            sides.append(np.percentile(across[sel], [2, 98]) if sel.sum() > 20 else None)
+        if sides[0] is None or sides[1] is None:
+            print(f"slice {k}: too few pixels")
+            continue
+        (true_up, true_down), (model_up, model_down) = sides
+        width = true_down - true_up, model_down - model_up
         print(
             f"slice {k}: true width {width[0]:5.1f} px, model {width[1]:5.1f} px, "
-            f"difference {width[1] - width[0]:+5.1f} px"
+            f"difference {width[1] - width[0]:+5.1f} px; the model's upper edge "
+            f"{model_up - true_up:+5.1f} px, lower edge {model_down - true_down:+5.1f} px "
+            "(+: down the image)"
         )
 
 

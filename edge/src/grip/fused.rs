@@ -90,9 +90,18 @@ pub struct FusedConfig {
     /// points lie on the track's model (within the surface gate), once the model is seasoned:
     /// a learnt segmenter's masks stop short of the log's silhouette (the shipped model's
     /// cover about 84 % of a log's pixels on the sparse row), which narrows the silhouette
-    /// radius. The growth stops where the points leave the surface (a depth edge). 0: masks as
-    /// they are.
+    /// radius. The growth stops where the points leave the surface (a depth edge). The shipped
+    /// model's masks miss up to 11 pixels along the top edge of a log's far end, 6 m away
+    /// (docs/evaluation.md); at 6 pixels the far end's silhouette looked the narrower and the
+    /// large end was taken at the small one. 0: masks as they are.
     pub mask_grow_px: u32,
+    /// How far (pixels) of `mask_grow_px` a mask may grow past the model's extent along its
+    /// axis (and at most 0.5 m). A mask that stops short of a log's end gets its end back this
+    /// way, but grown as far there as across the log it ran on past the end: on the sparse row
+    /// with the model's masks, 12 pixels everywhere put the small end 0.19 m too far out, and
+    /// no growth past the ends left a large end of the unorganized pile 8 cm short
+    /// (docs/evaluation.md).
+    pub mask_grow_past_end_px: u32,
     /// The logs' nominal length (m), used to place an end that has not been seen; `None`: never.
     pub nominal_length_m: Option<f64>,
     /// How far (m) an observed length may fall short of the nominal one and still count as the
@@ -160,7 +169,8 @@ impl Default for FusedConfig {
             track_switch_m: 0.12,
             surface_gate_m: 0.05,
             forget_track_frames: 300,
-            mask_grow_px: 6,
+            mask_grow_px: 12,
+            mask_grow_past_end_px: 6,
             nominal_length_m: Some(4.0),
             length_tolerance_m: 0.2,
             max_length_excess_m: 0.5,
@@ -726,10 +736,10 @@ fn radius_clipped_by_ground(
 }
 
 /// The camera-frame points of the pixels around `instance`'s mask, up to `grow_px` pixels out,
-/// that no mask claims and whose points lie within `gate_m` of `fit`'s surface (and not far
-/// past its ends), grown out from the mask pixel by pixel: the growth stops where the points
-/// leave the surface. Raw depths: the median of [`smoothed_point`] would mix the log's depths
-/// with the background's at the silhouette.
+/// that no mask claims and whose points lie within `gate_m` of `fit`'s surface (past its ends
+/// only in the first `past_end_px` steps, and at most 0.5 m), grown out from the mask pixel by
+/// pixel: the growth stops where the points leave the surface. Raw depths: the median of [`smoothed_point`] would mix the
+/// log's depths with the background's at the silhouette.
 fn grow_onto_surface(
     instance: &Instance,
     labels: &[u16],
@@ -737,6 +747,7 @@ fn grow_onto_surface(
     gate_m: f64,
     input: &GripInput<'_>,
     grow_px: u32,
+    past_end_px: u32,
 ) -> Vec<Point3<f64>> {
     let mut grown = Vec::new();
     if grow_px == 0 {
@@ -764,7 +775,8 @@ fn grow_onto_surface(
     }
     let [s0, s1] = fit.s_range_m;
     let mut next = Vec::new();
-    for _ in 0..grow_px {
+    for step in 0..grow_px {
+        let past_end_m = if step < past_end_px { 0.5 } else { 0.0 };
         next.clear();
         for &(u, v) in &frontier {
             let neighbours = [
@@ -790,7 +802,10 @@ fn grow_onto_surface(
                 };
                 let in_world = world_from_camera * p;
                 let s = fit.s_of(&in_world);
-                if fit.residual_m(&in_world).abs() < gate_m && s > s0 - 0.5 && s < s1 + 0.5 {
+                if fit.residual_m(&in_world).abs() < gate_m
+                    && s > s0 - past_end_m
+                    && s < s1 + past_end_m
+                {
                     grown.push(p);
                     next.push((nu, nv));
                 }
@@ -1358,7 +1373,15 @@ fn estimate_instance(
         && let Some(fit) = &model.fit
     {
         let gate = config.surface_gate_m.max(3.0 * fit.residual_sigma_m);
-        let grown = grow_onto_surface(instance, ctx.labels, fit, gate, input, config.mask_grow_px);
+        let grown = grow_onto_surface(
+            instance,
+            ctx.labels,
+            fit,
+            gate,
+            input,
+            config.mask_grow_px,
+            config.mask_grow_past_end_px,
+        );
         points.extend(grown.into_iter().step_by(step));
     }
     let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
@@ -2349,6 +2372,77 @@ mod tests {
         }
         assert_eq!(last.0, [true, true], "the whole log's ends");
         assert_eq!(last.1, [false, true], "the cut log's ends");
+    }
+
+    #[test]
+    fn a_mask_short_of_the_far_ends_top_edge_still_finds_the_large_end() {
+        // A 4 m log at 50 degrees to the line of sight, its large end (0.36 m) 6.5 m from the
+        // camera and its small end (0.30 m) 4.4 m. The segmenter's mask misses a strip along
+        // the log's top edge, 11 pixels wide at the far end and 1 at the near one: the trained
+        // model's mask of log 11 on the unorganized pile (docs/evaluation.md). Grown 6 pixels
+        // (the default before 12), the silhouettes left the large end in doubt and every grip
+        // lay 0.13-0.16 m toward the small end.
+        let log = synthetic::log_on_ground(1, (4.8, 0.0), 0.9, 4.0, 0.30, 0.36);
+        let truth = true_grip(&log);
+        let axis = (log.large_end - log.small_end).normalize();
+        let k = intrinsics();
+        let mut estimator = FusedEstimator::new(FusedConfig::default());
+        let mut estimates = Vec::new();
+        for frame in 0..14_u32 {
+            let (f, instances, tracks) = view(&[log], frame);
+            assert_eq!(instances.len(), 1);
+            let mask = &instances[0];
+            let in_mask = {
+                let mut grid = vec![false; k.pixel_count()];
+                for &p in &mask.pixels {
+                    grid[p as usize] = true;
+                }
+                grid
+            };
+            // The far end is to the left (world +y is image -u).
+            let columns = mask.pixels.iter().map(|&p| p % k.width);
+            let (u_far, u_near) = (
+                columns.clone().min().expect("mask"),
+                columns.max().expect("mask"),
+            );
+            let kept: Vec<u32> = mask
+                .pixels
+                .iter()
+                .copied()
+                .filter(|&p| {
+                    let (u, v) = (p % k.width, p / k.width);
+                    let far = f64::from(u_near - u) / f64::from(u_near - u_far);
+                    let cut = (1.0 + 10.0 * far).round() as u32;
+                    // Kept when the `cut` pixels above it are in the mask too.
+                    (1..=cut).all(|d| v >= d && in_mask[((v - d) * k.width + u) as usize])
+                })
+                .collect();
+            assert!(
+                kept.len() < mask.pixels.len() * 9 / 10,
+                "{} of {}",
+                kept.len(),
+                mask.pixels.len()
+            );
+            let short = vec![Instance::from_pixels(0.9, kept, k.width).expect("mask")];
+            if let Some(e) = estimate_frame(&mut estimator, &f, &short, &tracks)
+                .estimates
+                .first()
+            {
+                estimates.push((e.log_model.expect("model"), e.grip_point_in_world));
+            }
+        }
+        assert!(estimates.len() >= 6, "{} estimates", estimates.len());
+        for (model, grip) in &estimates[estimates.len() - 4..] {
+            assert!(
+                (model.large_end - log.large_end).norm() < (model.large_end - log.small_end).norm(),
+                "the large end taken at the small one: {model:?}"
+            );
+            let along_m = (grip - truth).dot(&axis);
+            assert!(
+                along_m.abs() < 0.05,
+                "grip {along_m} m off along the log: {model:?}"
+            );
+        }
     }
 
     #[test]
