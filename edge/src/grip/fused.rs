@@ -738,8 +738,8 @@ fn radius_clipped_by_ground(
 /// The camera-frame points of the pixels around `instance`'s mask, up to `grow_px` pixels out,
 /// that no mask claims and whose points lie within `gate_m` of `fit`'s surface (past its ends
 /// only in the first `past_end_px` steps, and at most 0.5 m), grown out from the mask pixel by
-/// pixel: the growth stops where the points leave the surface. Raw depths: the median of [`smoothed_point`] would mix the
-/// log's depths with the background's at the silhouette.
+/// pixel: the growth stops where the points leave the surface. Raw depths: the median of
+/// [`smoothed_point`] would mix the log's depths with the background's at the silhouette.
 fn grow_onto_surface(
     instance: &Instance,
     labels: &[u16],
@@ -2376,8 +2376,8 @@ mod tests {
 
     #[test]
     fn a_mask_short_of_the_far_ends_top_edge_still_finds_the_large_end() {
-        // A 4 m log at 50 degrees to the line of sight, its large end (0.36 m) 6.5 m from the
-        // camera and its small end (0.30 m) 4.4 m. The segmenter's mask misses a strip along
+        // A 4 m log at about 50 degrees to the line of sight, its large end (0.36 m) 6.5 m from
+        // the camera and its small end (0.30 m) 4.3 m. The segmenter's mask misses a strip along
         // the log's top edge, 11 pixels wide at the far end and 1 at the near one: the trained
         // model's mask of log 11 on the unorganized pile (docs/evaluation.md). Grown 6 pixels
         // (the default before 12), the silhouettes left the large end in doubt and every grip
