@@ -738,17 +738,21 @@ fn radius_clipped_by_ground(
 /// The camera-frame points of the pixels around `instance`'s mask, up to `grow_px` pixels out,
 /// that no mask claims and whose points lie within `gate_m` of `fit`'s surface (past its ends
 /// only in the first `past_end_px` steps, and at most 0.5 m), grown out from the mask pixel by
-/// pixel: the growth stops where the points leave the surface. Raw depths: the median of
-/// [`smoothed_point`] would mix the log's depths with the background's at the silhouette.
+/// pixel: the growth stops where the points leave the surface, and at points within the ground
+/// band of `ground` (the caller drops those anyway, and near a log's foot the ground lies within
+/// the gate of its surface for a strip a dozen pixels wide, which the growth crept over). Raw
+/// depths: the median of [`smoothed_point`] would mix the log's depths with the background's at
+/// the silhouette.
 fn grow_onto_surface(
     instance: &Instance,
     labels: &[u16],
     fit: &ConeFit,
     gate_m: f64,
     input: &GripInput<'_>,
-    grow_px: u32,
-    past_end_px: u32,
+    config: &FusedConfig,
+    ground: Option<&GroundPlane>,
 ) -> Vec<Point3<f64>> {
+    let (grow_px, past_end_px) = (config.mask_grow_px, config.mask_grow_past_end_px);
     let mut grown = Vec::new();
     if grow_px == 0 {
         return grown;
@@ -801,6 +805,9 @@ fn grow_onto_surface(
                     continue;
                 };
                 let in_world = world_from_camera * p;
+                if ground.is_some_and(|g| g.height_m(&in_world) < config.ground_band_m) {
+                    continue;
+                }
                 let s = fit.s_of(&in_world);
                 if fit.residual_m(&in_world).abs() < gate_m
                     && s > s0 - past_end_m
@@ -1367,6 +1374,12 @@ fn estimate_instance(
         out.skips.add(SkipReason::NoDepthUnderMask);
         return out;
     }
+    let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
+        .max(instance.bbox_px[3] - instance.bbox_px[1])
+        / 3)
+    .max(40);
+    let local = ctx.samples.within(instance.bbox_px, margin);
+    let ground = fit_plane(&local, &config.ground, ctx.seed ^ index as u64).or(ctx.global);
     if let Some(model) = slot.as_ref()
         && !track.new_track
         && model.seasoned(&config)
@@ -1379,17 +1392,11 @@ fn estimate_instance(
             fit,
             gate,
             input,
-            config.mask_grow_px,
-            config.mask_grow_past_end_px,
+            &config,
+            ground.as_ref(),
         );
         points.extend(grown.into_iter().step_by(step));
     }
-    let margin = ((instance.bbox_px[2] - instance.bbox_px[0])
-        .max(instance.bbox_px[3] - instance.bbox_px[1])
-        / 3)
-    .max(40);
-    let local = ctx.samples.within(instance.bbox_px, margin);
-    let ground = fit_plane(&local, &config.ground, ctx.seed ^ index as u64).or(ctx.global);
     let world: Vec<Point3<f64>> = points.iter().map(|p| pose * p).collect();
     let kept: Vec<Point3<f64>> = match &ground {
         Some(plane) => {
@@ -2443,6 +2450,75 @@ mod tests {
                 "grip {along_m} m off along the log: {model:?}"
             );
         }
+    }
+
+    #[test]
+    fn the_growth_does_not_creep_over_the_ground_at_a_logs_foot() {
+        // A 4 m log lying across the view 4.5 m ahead, its mask as rendered (exact depth). Beside
+        // its foot the ground lies within the surface gate of the log for a strip of pixels:
+        // without the ground plane the growth creeps over it.
+        let log = synthetic::log_on_ground(1, (0.0, 4.5), 0.0, 4.0, 0.28, 0.28);
+        let scene = Scene {
+            intrinsics: intrinsics(),
+            world_from_camera: synthetic::camera_pose(
+                Point3::new(0.0, 0.0, 2.0),
+                std::f64::consts::FRAC_PI_2,
+                0.35,
+            ),
+            logs: vec![log],
+            ground: true,
+        };
+        let rendered = synthetic::render(&scene, 0);
+        assert_eq!(rendered.instances.len(), 1);
+        let mask = &rendered.instances[0];
+        let tracks = vec![Some(track(0, 1, 5))];
+        let input = GripInput::new(&rendered.frame, &rendered.instances, &tracks).expect("input");
+        let mut labels = vec![0_u16; intrinsics().pixel_count()];
+        for &p in &mask.pixels {
+            labels[p as usize] = 1;
+        }
+        let fit = ConeFit::along_x(Point3::new(0.0, 4.5, 0.14), 0.14, 0.0);
+        let ground = GroundPlane {
+            normal: Vector3::z(),
+            offset_m: 0.0,
+            inliers: 1000,
+        };
+        let config = FusedConfig::default();
+        let heights = |plane: Option<&GroundPlane>| -> Vec<f64> {
+            grow_onto_surface(
+                mask,
+                &labels,
+                &fit,
+                config.surface_gate_m,
+                &input,
+                &config,
+                plane,
+            )
+            .iter()
+            .map(|p| (rendered.frame.world_from_camera * p).z)
+            .collect()
+        };
+        let in_band = |heights: &[f64]| {
+            heights
+                .iter()
+                .filter(|&&z| z < config.ground_band_m)
+                .count()
+        };
+        let free = heights(None);
+        let held = heights(Some(&ground));
+        assert!(
+            in_band(&free) > 100,
+            "{} of {} grown points in the band without the ground",
+            in_band(&free),
+            free.len()
+        );
+        assert_eq!(in_band(&held), 0, "grown into the ground band: {held:?}");
+        assert!(
+            held.len() + 100 < free.len(),
+            "{} against {}",
+            held.len(),
+            free.len()
+        );
     }
 
     #[test]
