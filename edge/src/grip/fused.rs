@@ -96,11 +96,11 @@ pub struct FusedConfig {
     /// large end was taken at the small one. 0: masks as they are.
     pub mask_grow_px: u32,
     /// How far (pixels) of `mask_grow_px` a mask may grow past the model's extent along its
-    /// axis (and at most 0.5 m). A mask that stops short of a log's end gets its end back this
-    /// way, but grown as far there as across the log it ran on past the end: on the sparse row
-    /// with the model's masks, 12 pixels everywhere put the small end 0.19 m too far out, and
-    /// no growth past the ends left a large end of the unorganized pile 8 cm short
-    /// (docs/evaluation.md).
+    /// axis (and at most 0.5 m, `GROW_PAST_END_MAX_M`). A mask that stops short of a log's end
+    /// gets its end back this way, but grown as far there as across the log it ran on past the
+    /// end: on the sparse row with the model's masks, 12 pixels everywhere put the small end
+    /// 0.19 m too far out, and no growth past the ends left a large end of the unorganized pile
+    /// 8 cm short (docs/evaluation.md).
     pub mask_grow_past_end_px: u32,
     /// The logs' nominal length (m), used to place an end that has not been seen; `None`: never.
     pub nominal_length_m: Option<f64>,
@@ -372,6 +372,9 @@ const DEPTH_JUMP_SIGMAS: f64 = 3.0;
 /// The least depth jump (m) that takes a mask pixel off the log: near the camera the depth
 /// sigma is millimetres, and a log's own curvature spans centimetres across the window.
 const DEPTH_JUMP_MIN_M: f64 = 0.2;
+/// How far (m) past the model's extent along its axis the mask growth may go in its first
+/// `mask_grow_past_end_px` steps.
+const GROW_PAST_END_MAX_M: f64 = 0.5;
 /// Grip estimates a track keeps for their scatter.
 const GRIP_HISTORY: usize = 10;
 /// Grips (a frame's own included) from which their scatter is measured.
@@ -737,12 +740,12 @@ fn radius_clipped_by_ground(
 
 /// The camera-frame points of the pixels around `instance`'s mask, up to `grow_px` pixels out,
 /// that no mask claims and whose points lie within `gate_m` of `fit`'s surface (past its ends
-/// only in the first `past_end_px` steps, and at most 0.5 m), grown out from the mask pixel by
-/// pixel: the growth stops where the points leave the surface, and at points within the ground
-/// band of `ground` (the caller drops those anyway, and near a log's foot the ground lies within
-/// the gate of its surface for a strip a dozen pixels wide, which the growth crept over). Raw
-/// depths: the median of [`smoothed_point`] would mix the log's depths with the background's at
-/// the silhouette.
+/// only in the first `past_end_px` steps, and at most [`GROW_PAST_END_MAX_M`]), grown out from
+/// the mask pixel by pixel: the growth stops where the points leave the surface, and at points
+/// within the ground band of `ground` (the caller drops those anyway, and near a log's foot the
+/// ground lies within the gate of its surface for a strip a dozen pixels wide, which the growth
+/// crept over). Raw depths: the median of [`smoothed_point`] would mix the log's depths with the
+/// background's at the silhouette.
 fn grow_onto_surface(
     instance: &Instance,
     labels: &[u16],
@@ -780,7 +783,11 @@ fn grow_onto_surface(
     let [s0, s1] = fit.s_range_m;
     let mut next = Vec::new();
     for step in 0..grow_px {
-        let past_end_m = if step < past_end_px { 0.5 } else { 0.0 };
+        let past_end_m = if step < past_end_px {
+            GROW_PAST_END_MAX_M
+        } else {
+            0.0
+        };
         next.clear();
         for &(u, v) in &frontier {
             let neighbours = [
@@ -2243,6 +2250,15 @@ mod tests {
         assert_eq!(estimator.tracked_logs(), 1);
     }
 
+    /// A full-frame label grid: 1 under `mask`, 0 elsewhere.
+    fn mask_grid(mask: &Instance, k: &CameraIntrinsics) -> Vec<u16> {
+        let mut labels = vec![0_u16; k.pixel_count()];
+        for &p in &mask.pixels {
+            labels[p as usize] = 1;
+        }
+        labels
+    }
+
     /// `instance`'s mask grown by `px` pixels in every direction (a square), within the image.
     fn dilated(instance: &Instance, px: u32, k: &CameraIntrinsics) -> Instance {
         let mut pixels = Vec::new();
@@ -2274,15 +2290,8 @@ mod tests {
             let wide = dilated(&instances[0], 3, &k);
             // The pixels added above the log's top see the ground 0.8 m behind it: off the log.
             let cloud = cloud_of(&f);
-            let grid = |mask: &Instance| {
-                let mut labels = vec![0_u16; k.pixel_count()];
-                for &p in &mask.pixels {
-                    labels[p as usize] = 1;
-                }
-                labels
-            };
-            let labels = grid(&wide);
-            let in_mask = grid(&instances[0]);
+            let labels = mask_grid(&wide, &k);
+            let in_mask = mask_grid(&instances[0], &k);
             let at = |u: u32, v: u32| in_mask[(v * k.width + u) as usize] == 1;
             // Added pixels with the log 4 rows below them, there and 4 columns to either side
             // (so not beside its ends, where the ground lies about as far as the log).
@@ -2399,13 +2408,7 @@ mod tests {
             let (f, instances, tracks) = view(&[log], frame);
             assert_eq!(instances.len(), 1);
             let mask = &instances[0];
-            let in_mask = {
-                let mut grid = vec![false; k.pixel_count()];
-                for &p in &mask.pixels {
-                    grid[p as usize] = true;
-                }
-                grid
-            };
+            let in_mask = mask_grid(mask, &k);
             // The far end is to the left (world +y is image -u).
             let columns = mask.pixels.iter().map(|&p| p % k.width);
             let (u_far, u_near) = (
@@ -2421,7 +2424,7 @@ mod tests {
                     let far = f64::from(u_near - u) / f64::from(u_near - u_far);
                     let cut = (1.0 + 10.0 * far).round() as u32;
                     // Kept when the `cut` pixels above it are in the mask too.
-                    (1..=cut).all(|d| v >= d && in_mask[((v - d) * k.width + u) as usize])
+                    (1..=cut).all(|d| v >= d && in_mask[((v - d) * k.width + u) as usize] == 1)
                 })
                 .collect();
             assert!(
@@ -2473,10 +2476,7 @@ mod tests {
         let mask = &rendered.instances[0];
         let tracks = vec![Some(track(0, 1, 5))];
         let input = GripInput::new(&rendered.frame, &rendered.instances, &tracks).expect("input");
-        let mut labels = vec![0_u16; intrinsics().pixel_count()];
-        for &p in &mask.pixels {
-            labels[p as usize] = 1;
-        }
+        let labels = mask_grid(mask, &intrinsics());
         let fit = ConeFit::along_x(Point3::new(0.0, 4.5, 0.14), 0.14, 0.0);
         let ground = GroundPlane {
             normal: Vector3::z(),
