@@ -704,6 +704,9 @@ fn radius_clipped_by_ground(
     up: &Vector3<f64>,
     band_m: f64,
 ) -> f64 {
+    // Both bisections end within 2^-26 of their ranges (1 m, and r): under 0.02 micrometre.
+    // (40 by 50 steps took a tenth of the fused method's time on the perception bench.)
+    const BISECTION_STEPS: usize = 26;
     // With the ground side at negative t.
     let across_up = across.dot(up).abs();
     let sight_up = sight.dot(up);
@@ -716,7 +719,7 @@ fn radius_clipped_by_ground(
             return 0.0;
         }
         let (mut lo, mut hi) = (-r, 0.0);
-        for _ in 0..40 {
+        for _ in 0..BISECTION_STEPS {
             let t = 0.5 * (lo + hi);
             if height(t) > band_m {
                 hi = t;
@@ -727,7 +730,7 @@ fn radius_clipped_by_ground(
         r - hi
     };
     let (mut lo, mut hi) = (0.0, 1.0);
-    for _ in 0..50 {
+    for _ in 0..BISECTION_STEPS {
         let r = 0.5 * (lo + hi);
         if 0.48 * kept_width(r) < half_width_m {
             lo = r;
@@ -771,15 +774,24 @@ fn grow_onto_surface(
     }
     let bw = (bu1 - bu0 + 1) as usize;
     let local = |u: u32, v: u32| (v - bv0) as usize * bw + (u - bu0) as usize;
-    let mut visited = vec![false; bw * (bv1 - bv0 + 1) as usize];
-    let mut frontier: Vec<(u32, u32)> = Vec::new();
-    for &p in &instance.pixels {
-        let (u, v) = (p % w, p / w);
-        if (bu0..=bu1).contains(&u) && (bv0..=bv1).contains(&v) {
-            visited[local(u, v)] = true;
-            frontier.push((u, v));
-        }
-    }
+    // Unlabelled pixels already tried; mask pixels are never tried (their label is not 0).
+    let mut visited = vec![0_u64; (bw * (bv1 - bv0 + 1) as usize).div_ceil(64)];
+    // The growth starts from the mask pixels next to an unlabelled one. Neighbours by pixel
+    // index: at the image's left and right edges the index wraps to the other edge, which can
+    // only add a start that grows nothing (the bounds are checked below).
+    let unlabelled = |at: Option<u32>| at.is_some_and(|at| labels.get(at as usize) == Some(&0));
+    let mut frontier: Vec<(u32, u32)> = instance
+        .pixels
+        .iter()
+        .filter(|&&p| {
+            unlabelled(p.checked_sub(1))
+                || unlabelled(p.checked_add(1))
+                || unlabelled(p.checked_sub(w))
+                || unlabelled(p.checked_add(w))
+        })
+        .map(|&p| (p % w, p / w))
+        .filter(|&(u, v)| (bu0..=bu1).contains(&u) && (bv0..=bv1).contains(&v))
+        .collect();
     let [s0, s1] = fit.s_range_m;
     let mut next = Vec::new();
     for step in 0..grow_px {
@@ -800,14 +812,15 @@ fn grow_onto_surface(
                 if !(bu0..=bu1).contains(&nu) || !(bv0..=bv1).contains(&nv) {
                     continue;
                 }
-                let at = local(nu, nv);
-                if visited[at] {
-                    continue;
-                }
-                visited[at] = true;
                 if labels.get((nv * w + nu) as usize) != Some(&0) {
                     continue;
                 }
+                let at = local(nu, nv);
+                let (word, bit) = (at / 64, 1_u64 << (at % 64));
+                if visited[word] & bit != 0 {
+                    continue;
+                }
+                visited[word] |= bit;
                 let Some(p) = input.cloud.point_at(nu, nv) else {
                     continue;
                 };
@@ -874,7 +887,10 @@ impl TrackModel {
                 .iter()
                 .map(|(k, v)| (std::cmp::Reverse(age(v)), v.count, *k))
                 .collect();
-            order.sort_unstable_by(|a, b| b.cmp(a));
+            // Only which are kept matters, not their order: a selection, not a sort (a full
+            // map is trimmed every frame, and sorting its 20 000 voxels took a third of the
+            // fused method's time on the sparse row).
+            order.select_nth_unstable_by(config.max_voxels_per_log, |a, b| b.cmp(a));
             for (_, _, key) in &order[config.max_voxels_per_log..] {
                 self.voxels.remove(key);
             }
@@ -3150,6 +3166,30 @@ mod tests {
         assert_eq!(all.labels[560], 2);
         assert_eq!(all.labels[595], 2);
         assert_eq!(all.labels[620], 3);
+    }
+
+    #[test]
+    fn a_full_map_keeps_its_newest_then_its_most_observed_voxels() {
+        let config = FusedConfig {
+            max_voxels_per_log: 3,
+            voxel_m: 1.0,
+            ..FusedConfig::default()
+        };
+        let mut model = TrackModel::default();
+        let at = |x: f64| Point3::new(x + 0.5, 0.5, 0.5);
+        // Frame 1: voxel 0 observed three times, voxel 1 once, voxel 2 twice (the map is full).
+        let first = [at(0.0), at(0.0), at(0.0), at(1.0), at(2.0), at(2.0)];
+        model.add(&first, 1, &config);
+        assert_eq!(model.voxels.len(), 3);
+        // Frame 2: voxel 3, the newest; the least observed of the older ones goes.
+        model.add(&[at(3.0)], 2, &config);
+        let mut kept: Vec<i64> = model
+            .voxels
+            .values()
+            .map(|v| (v.sum.x / f64::from(v.count)).floor() as i64)
+            .collect();
+        kept.sort_unstable();
+        assert_eq!(kept, [0, 2, 3]);
     }
 
     #[test]
