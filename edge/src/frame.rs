@@ -139,6 +139,11 @@ pub trait Segmenter {
     fn name(&self) -> &str;
     /// Finds the log instances in `frame`, in no particular order (unsorted).
     fn segment(&mut self, frame: &Frame) -> Result<Vec<Instance>, SegmentError>;
+    /// How far (pixels) this segmenter's masks may stop short of a log's silhouette. The fused
+    /// method grows each mask that far onto its log's modelled surface
+    /// (`FusedConfig::mask_grow_px`): no farther, for every pixel past the mask's edge that the
+    /// growth takes from a mask that was whole is another log's, or the ground's.
+    fn mask_shortfall_px(&self) -> u32;
 }
 
 /// Why a segmenter could not process a frame.

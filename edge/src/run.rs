@@ -275,6 +275,7 @@ fn open_producer(args: &RunArgs) -> anyhow::Result<(Producer, f64)> {
         selection,
         args.bundles == "on",
         args.grip_threads,
+        segmenter.mask_shortfall_px(),
     )?;
     for (flag, hz) in [
         ("--camera-hz", args.camera_hz),

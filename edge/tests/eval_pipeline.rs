@@ -365,6 +365,9 @@ impl Segmenter for BadSegmenter {
     fn name(&self) -> &'static str {
         "test"
     }
+    fn mask_shortfall_px(&self) -> u32 {
+        0
+    }
     fn segment(&mut self, frame: &Frame) -> Result<Vec<Instance>, SegmentError> {
         let index = frame.index as usize;
         if index == 8 {

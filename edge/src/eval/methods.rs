@@ -72,22 +72,30 @@ impl Default for SegmenterArgs {
     }
 }
 
-/// A fresh estimator for method `name`, proposing by `selection` (bundle grips on for the
-/// fused method).
+/// A fresh estimator for method `name`, proposing by `selection` (the fused method with bundle
+/// grips, its masks grown as far as the shipped model's fall short).
 pub fn build_method(
     name: &str,
     selection: SelectionConfig,
 ) -> Result<Box<dyn GripEstimator + Send>, EvalError> {
-    build_method_with(name, selection, true, 0)
+    build_method_with(
+        name,
+        selection,
+        true,
+        0,
+        FusedConfig::default().mask_grow_px,
+    )
 }
 
-/// [`build_method`], choosing whether the fused method proposes bundle grips, and the threads
-/// its per-log work runs on (0: the machine's cores; the estimates do not depend on it).
+/// [`build_method`], choosing whether the fused method proposes bundle grips, the threads its
+/// per-log work runs on (0: the machine's cores; the estimates do not depend on it), and how
+/// far it grows the masks (the segmenter's [`Segmenter::mask_shortfall_px`]).
 pub fn build_method_with(
     name: &str,
     selection: SelectionConfig,
     bundles: bool,
     grip_threads: usize,
+    mask_grow_px: u32,
 ) -> Result<Box<dyn GripEstimator + Send>, EvalError> {
     match name {
         "paper" => Ok(Box::new(PaperEstimator::new(PaperConfig {
@@ -100,6 +108,7 @@ pub fn build_method_with(
                 selection,
                 bundles: defaults.bundles.filter(|_| bundles),
                 threads: grip_threads,
+                mask_grow_px,
                 ..defaults
             })))
         }

@@ -93,7 +93,12 @@ pub struct FusedConfig {
     /// radius. The growth stops where the points leave the surface (a depth edge). The shipped
     /// model's masks miss up to 11 pixels along the top edge of a log's far end, 6 m away
     /// (docs/evaluation.md); at 6 pixels the far end's silhouette looked the narrower and the
-    /// large end was taken at the small one. 0: masks as they are.
+    /// large end was taken at the small one. Set it to the segmenter's
+    /// [`crate::frame::Segmenter::mask_shortfall_px`] (`eval` and `run` do; the default is
+    /// the shipped model's): growth from a whole mask takes only pixels of other logs and of
+    /// the ground that happen to lie within the gate (with the oracle's masks, 12 pixels
+    /// instead of its 4 took the dense pile's radial and vertical RMSE from 0.012 and 0.009 m
+    /// to 0.030 and 0.018 m). 0: masks as they are.
     pub mask_grow_px: u32,
     /// How far (pixels) of `mask_grow_px` a mask may grow past the model's extent along its
     /// axis (and at most 0.5 m, `GROW_PAST_END_MAX_M`). A mask that stops short of a log's end
@@ -169,7 +174,7 @@ impl Default for FusedConfig {
             track_switch_m: 0.12,
             surface_gate_m: 0.05,
             forget_track_frames: 300,
-            mask_grow_px: 12,
+            mask_grow_px: crate::segment::onnx::MASK_SHORTFALL_PX,
             mask_grow_past_end_px: 6,
             nominal_length_m: Some(4.0),
             length_tolerance_m: 0.2,

@@ -29,6 +29,13 @@ pub const MASK_COEFFICIENTS: usize = 32;
 pub const PROTO_STRIDE: usize = 4;
 /// Letterbox padding (YOLO's grey), in 0..=1.
 const PAD_VALUE: f32 = 114.0 / 255.0;
+/// How far (pixels) the shipped model's masks stop short of a log's silhouette, for the fused
+/// method's growth ([`Segmenter::mask_shortfall_px`]). Measured with
+/// `docs/scripts/mask_widths.py` on the unorganized pile (docs/evaluation.md): a log's mask misses
+/// its top edge by up to 11 pixels at the far end 6 m away (up to 19 in some frames), and its
+/// masks cover about 84 % of a log's pixels on the sparse row. Twelve met the accuracy goals on
+/// all three scenarios; six left a large end taken for the small one.
+pub const MASK_SHORTFALL_PX: u32 = 12;
 
 /// Which runtime executes the model.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -830,6 +837,10 @@ fn layout_of(session: &ort::session::Session) -> Result<ModelLayout, String> {
 impl Segmenter for OnnxSegmenter {
     fn name(&self) -> &'static str {
         "onnx"
+    }
+
+    fn mask_shortfall_px(&self) -> u32 {
+        MASK_SHORTFALL_PX
     }
 
     fn segment(&mut self, frame: &Frame) -> Result<Vec<Instance>, SegmentError> {

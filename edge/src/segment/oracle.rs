@@ -170,6 +170,15 @@ impl Segmenter for OracleSegmenter {
         "oracle"
     }
 
+    /// The deepest erosion the error model asks for: its most negative boundary bias and the
+    /// wobble's amplitude (4 pixels by default; 0 for the perfect masks). A bound: the 7 x 7
+    /// box filter behind the erosion takes off at most 3.
+    fn mask_shortfall_px(&self) -> u32 {
+        let m = &self.model;
+        let erosion_px = (-m.boundary_bias_px[0]).max(0.0) + m.boundary_noise_px.max(0.0);
+        erosion_px.ceil().min(f64::from(u16::MAX)) as u32
+    }
+
     fn segment(&mut self, frame: &Frame) -> Result<Vec<Instance>, SegmentError> {
         let k = frame.intrinsics;
         let (w, h) = (k.width, k.height);
@@ -639,6 +648,62 @@ mod tests {
         assert_eq!(sizes, vec![240 * 15, 240 * 15]);
         assert!(out.iter().all(|i| (i.score - 1.0).abs() < 1e-6));
         assert_eq!(s.name(), "oracle");
+    }
+
+    #[test]
+    fn the_masks_fall_short_of_a_log_by_at_most_the_declared_shortfall() {
+        // Boundary errors only (the default's bias range and wobble), so each instance is one
+        // of the two 240 x 15 logs of `frame`.
+        let model = DetectorErrorModel {
+            boundary_bias_px: DetectorErrorModel::default().boundary_bias_px,
+            boundary_noise_px: DetectorErrorModel::default().boundary_noise_px,
+            ..DetectorErrorModel::perfect()
+        };
+        let mut s = OracleSegmenter::new(model);
+        let shortfall = s.mask_shortfall_px();
+        assert_eq!(shortfall, 4);
+        assert_eq!(
+            OracleSegmenter::new(DetectorErrorModel::perfect()).mask_shortfall_px(),
+            0
+        );
+        let w = 320;
+        // Pixels from the edge of log 1 (u 40..280, v 100..115) or log 2 (v 115..130).
+        let depth_in = |p: u32| {
+            let (u, v) = (p % w, p / w);
+            let (top, bottom) = if v < 115 { (100, 114) } else { (115, 129) };
+            (u - 40).min(279 - u).min(v - top).min(bottom - v)
+        };
+        let mut missed_near_edge = 0;
+        for index in 0..30 {
+            let out = s.segment(&frame(index)).unwrap();
+            assert_eq!(out.len(), 2, "frame {index}");
+            for instance in &out {
+                let in_mask: std::collections::HashSet<u32> =
+                    instance.pixels.iter().copied().collect();
+                let upper = instance.pixels.iter().filter(|&&p| p / w < 115).count();
+                let rows = if 2 * upper > instance.pixels.len() {
+                    100..115
+                } else {
+                    115..130
+                };
+                for v in rows {
+                    for u in 40..280 {
+                        let p = v * w + u;
+                        if in_mask.contains(&p) {
+                            continue;
+                        }
+                        assert!(
+                            depth_in(p) < shortfall,
+                            "frame {index}: pixel ({u}, {v}) {} px inside the log is off its mask",
+                            depth_in(p)
+                        );
+                        missed_near_edge += 1;
+                    }
+                }
+            }
+        }
+        // The masks do fall short (the growth has something to take back).
+        assert!(missed_near_edge > 1000, "{missed_near_edge}");
     }
 
     #[test]
