@@ -562,15 +562,17 @@ fn smoothed_point(
 }
 
 /// Sorts 16 values that are not NaN, ascending: Batcher's odd-even merge sort, 63
-/// compare-exchanges written out, so the values stay in registers and no branch depends on the
-/// data (several times faster than an insertion sort on the depth windows).
+/// compare-exchanges written out, so the values stay in registers, each a select the compiler
+/// must not turn into a branch (written as `if`, they compiled to 96 data-dependent branches,
+/// and a sort of random depths took about 270 ns against about 45 ns as selects).
 fn sort16(v: &mut [f64; 16]) {
     macro_rules! network {
         ($(($a:literal, $b:literal)),* $(,)?) => {
             $(
                 let (x, y) = (v[$a], v[$b]);
-                v[$a] = if y < x { y } else { x };
-                v[$b] = if y < x { x } else { y };
+                let swap = y < x;
+                v[$a] = std::hint::select_unpredictable(swap, y, x);
+                v[$b] = std::hint::select_unpredictable(swap, x, y);
             )*
         };
     }
