@@ -89,13 +89,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
 pub fn evaluate_args(args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let selection = selection(args.min_score)?;
     let mut segmenter = build_segmenter(&args.segmenter, args.seed.unwrap_or(0))?;
-    let grow_px = segmenter.mask_shortfall_px();
+    let (bundles, grow_px) = (args.bundles == "on", segmenter.mask_shortfall_px());
     let methods = parse_methods(&args.method)?
         .into_iter()
-        .map(|name| {
-            let bundles = args.bundles == "on";
-            build_method_with(name, selection, bundles, args.grip_threads, grow_px)
-        })
+        .map(|name| build_method_with(name, selection, bundles, args.grip_threads, grow_px))
         .collect::<Result<Vec<_>, _>>()?;
     let options = SourceOptions {
         seed: args.seed,

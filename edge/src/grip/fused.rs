@@ -563,8 +563,8 @@ fn smoothed_point(
 
 /// Sorts 16 values that are not NaN, ascending: Batcher's odd-even merge sort, 63
 /// compare-exchanges written out, so the values stay in registers, each a select the compiler
-/// must not turn into a branch (written as `if`, they compiled to 96 data-dependent branches,
-/// and a sort of random depths took about 270 ns against about 45 ns as selects).
+/// must not turn into a branch (written as `if`, they compiled to data-dependent branches, and
+/// the unorganized pile's fused grip stage took about 1.2 ms longer: docs/evaluation.md).
 fn sort16(v: &mut [f64; 16]) {
     macro_rules! network {
         ($(($a:literal, $b:literal)),* $(,)?) => {

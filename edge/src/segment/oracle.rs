@@ -673,7 +673,7 @@ mod tests {
             let (top, bottom) = if v < 115 { (100, 114) } else { (115, 129) };
             (u - 40).min(279 - u).min(v - top).min(bottom - v)
         };
-        let mut missed_near_edge = 0;
+        let (mut missed_near_edge, mut deepest_miss) = (0, 0);
         for index in 0..30 {
             let out = s.segment(&frame(index)).unwrap();
             assert_eq!(out.len(), 2, "frame {index}");
@@ -698,12 +698,18 @@ mod tests {
                             depth_in(p)
                         );
                         missed_near_edge += 1;
+                        deepest_miss = deepest_miss.max(depth_in(p));
                     }
                 }
             }
         }
-        // The masks do fall short (the growth has something to take back).
+        // The masks do fall short (the growth has something to take back), and the bound is
+        // near what they lose: 3 pixels deep (depths 0-2) against the declared 4.
         assert!(missed_near_edge > 1000, "{missed_near_edge}");
+        assert!(
+            deepest_miss + 2 >= shortfall,
+            "deepest miss {deepest_miss} px in"
+        );
     }
 
     #[test]
