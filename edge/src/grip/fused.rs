@@ -109,10 +109,13 @@ pub struct FusedConfig {
     pub mask_grow_past_end_px: u32,
     /// The logs' nominal length (m), used to place an end that has not been seen; `None`: never.
     pub nominal_length_m: Option<f64>,
-    /// How far (m) an observed length may fall short of the nominal one and still count as the
-    /// whole log. A log observed shorter than that with both ends seen has an end that is not
-    /// where the log ends (a mask cut short): its centre of gravity is in doubt along the axis
-    /// by half the shortfall.
+    /// How far (m) an observed length may fall short of the nominal one, or run past it, and
+    /// still count as the whole log. A log observed shorter or longer than that with both ends
+    /// seen has an end that is not where the log ends (a mask cut short, or one run on over
+    /// the next log's end): its centre of gravity is in doubt along the axis by half the
+    /// difference. With the model's masks on the calibration worlds' dense pile, a nearest log
+    /// modelled 0.3-0.4 m too long put its grip 13-15 cm off along the axis, under axial
+    /// sigmas of 8 cm (docs/evaluation.md, "Calibration").
     pub length_tolerance_m: f64,
     /// How far (m) a model may run past the nominal length before it is refused as more than
     /// one log (`too_long`: two logs end to end in one mask, or a log and the ground beyond it).
@@ -352,8 +355,23 @@ const SILHOUETTES: usize = 40;
 /// end. On the dense pile the median over 40 frames missed the true taper by up to 0.01 with
 /// the oracle segmenter (two of five logs of the wrong sign or about zero) and by 0.008 with
 /// the ONNX model (docs/evaluation.md), while the spread over the frames alone made such a
-/// median look certain (`taper_p_wrong` 0.00).
+/// median look certain (`taper_p_wrong` 0.00). This is the least of it...
 const SILHOUETTE_TAPER_SYSTEMATIC: f64 = 0.002;
+/// ... which grows with how far the segmenter's masks fall short of a log
+/// (`FusedConfig::mask_grow_px`), per pixel of that shortfall: masks that stop short unevenly
+/// make one half's silhouette the narrower in every frame. 0.002 at the oracle's 4 pixels (its
+/// value above), 0.006 at the shipped model's 12: on the calibration worlds' dense pile the
+/// model's masks took the large end at the small one in 612 of 3711 proposable estimates (16
+/// %, grips about 0.2 m off along the axis under axial sigmas of 8 cm), 0.002 making the doubt
+/// about the large end look small (docs/evaluation.md, "Calibration").
+const SILHOUETTE_TAPER_SYSTEMATIC_PER_SHORTFALL_PX: f64 = 0.0005;
+
+/// The error of a track's silhouette taper that is the same in every frame, for masks that
+/// fall short of a log by up to `mask_shortfall_px`.
+fn silhouette_taper_systematic(mask_shortfall_px: u32) -> f64 {
+    SILHOUETTE_TAPER_SYSTEMATIC
+        .max(SILHOUETTE_TAPER_SYSTEMATIC_PER_SHORTFALL_PX * f64::from(mask_shortfall_px))
+}
 /// Sigma (m) of the radius prior from three or more silhouettes. It is far tighter than the
 /// silhouettes' own scatter (0.8 cm from frame to frame on the log below): the prior is one
 /// term against the fit's up to 1000 surface points, each weighted by the fit's residual
@@ -417,10 +435,14 @@ impl TrackModel {
     ///   `nominal_taper` when given (else as measured). Before the silhouettes give a sign, the
     ///   nominal size with the last fit's sign, in doubt: the fit's own taper is steepened by
     ///   the end faces and the lower edges cut at the ground.
+    ///
+    /// `taper_systematic`: the part of a silhouette taper's error that more frames do not
+    /// average out ([`silhouette_taper_systematic`]).
     fn shape_priors(
         &self,
         axis: &Vector3<f64>,
         nominal_taper: Option<[f64; 2]>,
+        taper_systematic: f64,
     ) -> (ShapePriors, f64) {
         let mut priors = ShapePriors::default();
         let mut p_wrong = 0.5;
@@ -445,7 +467,7 @@ impl TrackModel {
                 let sd = (t.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
                 // Standard error of a median: 1.25 sd / sqrt(n), and the error that more
                 // frames do not average out.
-                let se = (1.2533 * sd / n.sqrt()).hypot(SILHOUETTE_TAPER_SYSTEMATIC);
+                let se = (1.2533 * sd / n.sqrt()).hypot(taper_systematic);
                 p_wrong = normal_cdf(-median.abs() / se);
                 let along = median * canonical_sign(axis, &self.taper_reference_axis);
                 priors.taper = Some(match nominal_taper {
@@ -1540,7 +1562,11 @@ fn estimate_instance(
         / fit_points.len().max(1) as f64;
     let towards = centroid - ctx.camera_in_world.coords;
     let start_axis = model.fit.map_or(Vector3::x(), |f| f.axis.into_inner());
-    let (priors, taper_p_wrong) = model.shape_priors(&start_axis, config.nominal_taper);
+    let (priors, taper_p_wrong) = model.shape_priors(
+        &start_axis,
+        config.nominal_taper,
+        silhouette_taper_systematic(config.mask_grow_px),
+    );
     let fit = match fit_cone_with(
         &fit_points,
         model.fit.as_ref(),
@@ -1963,14 +1989,15 @@ fn grip_of(
     let depth_sigma = config.depth_sigma_at_1m_m * (point - camera_in_world).norm_squared();
     let seen_end = SIGMA_END_M.hypot(END_DEPTH_SHARE * depth_sigma);
     let end_sigma = match whole.ends_seen {
-        // Both ends seen, yet shorter than a log of the assortment: one of them is not where
-        // the log ends (a mask cut short where the model lost the log, or an occluder taken
-        // for background), and which one is not known. The centre of gravity is then half the
-        // shortfall to one side or the other.
+        // Both ends seen, yet shorter or longer than a log of the assortment: one of them is
+        // not where the log ends (a mask cut short where the model lost the log, an occluder
+        // taken for background, or a mask run on over the next log's end or the ground beyond
+        // it), and which one is not known. The centre of gravity is then half the difference
+        // to one side or the other.
         [true, true] => {
-            let shortfall = config.nominal_length_m.map_or(0.0, |l| l - length).max(0.0);
-            let in_doubt = if shortfall > config.length_tolerance_m {
-                shortfall / 2.0
+            let off_m = config.nominal_length_m.map_or(0.0, |l| (l - length).abs());
+            let in_doubt = if off_m > config.length_tolerance_m {
+                off_m / 2.0
             } else {
                 0.0
             };
@@ -2461,19 +2488,25 @@ mod tests {
                 .estimates
                 .first()
             {
-                estimates.push((e.log_model.expect("model"), e.grip_point_in_world));
+                let sigma_m = e.sigma_m.expect("sigmas");
+                estimates.push((e.log_model.expect("model"), e.grip_point_in_world, sigma_m));
             }
         }
         assert!(estimates.len() >= 6, "{} estimates", estimates.len());
-        for (model, grip) in &estimates[estimates.len() - 4..] {
+        // The silhouettes of masks that fall 12 pixels short leave the large end a one in
+        // five to one in four chance of being the other (`silhouette_taper_systematic`), so
+        // the grip lies between the two ends' centres of gravity, nearer the right one, and
+        // its axial sigma says how far off it may be.
+        for (model, grip, sigma_m) in &estimates[estimates.len() - 4..] {
             assert!(
                 (model.large_end - log.large_end).norm() < (model.large_end - log.small_end).norm(),
                 "the large end taken at the small one: {model:?}"
             );
             let along_m = (grip - truth).dot(&axis);
             assert!(
-                along_m.abs() < 0.05,
-                "grip {along_m} m off along the log: {model:?}"
+                along_m.abs() < 0.1 && along_m.abs() < sigma_m[1],
+                "grip {along_m} m off along the log, axial sigma {}: {model:?}",
+                sigma_m[1]
             );
         }
     }
@@ -2633,7 +2666,13 @@ mod tests {
         // Two 4 m logs of 26-30 cm, touching, broadside 4.3 and 4.6 m away.
         let near = synthetic::log_on_ground(1, (4.3, 0.0), half_pi, 4.0, 0.26, 0.3);
         let far = synthetic::log_on_ground(2, (4.6, 0.0), half_pi, 4.0, 0.26, 0.3);
-        let mut estimator = FusedEstimator::new(FusedConfig::default());
+        // The masks are exact: nothing to grow, and the silhouettes' taper as good as masks
+        // get (with the shipped model's 12 pixels its doubt keeps these logs from a proposal
+        // for longer than the ten frames).
+        let mut estimator = FusedEstimator::new(FusedConfig {
+            mask_grow_px: 0,
+            ..FusedConfig::default()
+        });
         let mut last = GripOutput::default();
         for frame in 0..10_u32 {
             let (f, instances, tracks) = view(&[near, far], frame);
@@ -2664,6 +2703,7 @@ mod tests {
         // Without bundles the same frames propose the single log.
         let mut single = FusedEstimator::new(FusedConfig {
             bundles: None,
+            mask_grow_px: 0,
             ..FusedConfig::default()
         });
         for frame in 0..10_u32 {
@@ -2860,6 +2900,43 @@ mod tests {
     }
 
     #[test]
+    fn masks_that_fall_further_short_leave_the_large_end_more_in_doubt() {
+        // Forty silhouettes that all agree on a taper of 0.004 a metre: their spread says
+        // nothing of the error every frame shares.
+        let model = TrackModel {
+            silhouette_radii_m: [0.12; 3].into(),
+            silhouette_tapers: [0.004; SILHOUETTES].into(),
+            taper_reference_axis: Vector3::x(),
+            ..TrackModel::default()
+        };
+        let nominal = Some([0.007, 0.002]);
+        let p_wrong = |shortfall_px: u32| {
+            let systematic = silhouette_taper_systematic(shortfall_px);
+            let (priors, p) = model.shape_priors(&Vector3::x(), nominal, systematic);
+            assert_eq!(
+                priors.taper,
+                Some((0.007, 0.002)),
+                "the sign is the silhouettes'"
+            );
+            p
+        };
+        // Perfect masks and the oracle's (4 px) share the least systematic error, 0.002 a
+        // metre: the sign is two of its sigmas from zero.
+        assert!((silhouette_taper_systematic(0) - SILHOUETTE_TAPER_SYSTEMATIC).abs() < 1e-12);
+        assert!(
+            (p_wrong(0) - normal_cdf(-2.0)).abs() < 1e-3,
+            "{}",
+            p_wrong(0)
+        );
+        assert!((p_wrong(4) - p_wrong(0)).abs() < 1e-12);
+        // The shipped model's masks (12 px): 0.006 a metre, two thirds of a sigma, a one in
+        // four chance that the other end is the large one.
+        let model_p = p_wrong(crate::segment::onnx::MASK_SHORTFALL_PX);
+        assert!((model_p - normal_cdf(-2.0 / 3.0)).abs() < 1e-3, "{model_p}");
+        assert!(model_p > 0.2 && model_p < 0.3, "{model_p}");
+    }
+
+    #[test]
     fn a_flattened_fit_takes_the_priors_taper_for_the_centre_of_gravity() {
         // A 4 m log along x whose fit flattened its taper to 0.002 per metre.
         let mut fit = ConeFit::along_x(Point3::new(1.0, 2.0, 0.3), 0.12, 0.002);
@@ -3004,7 +3081,7 @@ mod tests {
     }
 
     #[test]
-    fn a_log_seen_whole_but_short_of_the_assortment_is_in_doubt_along_the_axis() {
+    fn a_log_seen_whole_but_short_of_or_longer_than_the_assortment_is_in_doubt_along_the_axis() {
         // Both ends seen, 4 m: only the seen ends' error along the axis.
         let (fit, config, camera, seen) = four_metre_log_seen_whole();
         let whole = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
@@ -3026,6 +3103,27 @@ mod tests {
         let ends = [near.axis_point(-1.925), near.axis_point(1.925)];
         let nearly = whole_log(&near, &ends, &config, Some(0.007)).unwrap();
         let fine = grip_of(&nearly, &near, None, 0.0, &[], &camera, &config).unwrap();
+        assert!(
+            (fine.sigma_m[1] - sure.sigma_m[1]).abs() < 0.01,
+            "{:?}",
+            fine.sigma_m
+        );
+        // Both "seen", 4.4 m (a mask run on over the next log's end): one end is 0.4 m past
+        // the log's, which one is not known, so the centre of gravity is 0.2 m in doubt.
+        let mut long = fit;
+        long.s_range_m = [-2.2, 2.2];
+        let long_ends = [long.axis_point(-2.2), long.axis_point(2.2)];
+        let over = whole_log(&long, &long_ends, &config, Some(0.007)).unwrap();
+        assert_eq!(over.ends_seen, [true, true]);
+        let run_on = grip_of(&over, &long, None, 0.0, &[], &camera, &config).unwrap();
+        assert!(run_on.sigma_m[1] >= 0.2, "{:?}", run_on.sigma_m);
+        assert!(run_on.sigma_m[1] > config.max_sigma_m[1]);
+        // 4.15 m is within the tolerance: no doubt added.
+        let mut bit_long = fit;
+        bit_long.s_range_m = [-2.075, 2.075];
+        let ends = [bit_long.axis_point(-2.075), bit_long.axis_point(2.075)];
+        let a_bit = whole_log(&bit_long, &ends, &config, Some(0.007)).unwrap();
+        let fine = grip_of(&a_bit, &bit_long, None, 0.0, &[], &camera, &config).unwrap();
         assert!(
             (fine.sigma_m[1] - sure.sigma_m[1]).abs() < 0.01,
             "{:?}",
