@@ -2493,10 +2493,11 @@ mod tests {
             }
         }
         assert!(estimates.len() >= 6, "{} estimates", estimates.len());
-        // The silhouettes of masks that fall 12 pixels short leave the large end a one in
-        // five to one in four chance of being the other (`silhouette_taper_systematic`), so
-        // the grip lies between the two ends' centres of gravity, nearer the right one, and
-        // its axial sigma says how far off it may be.
+        // Masks cut like these make the far end's silhouette the narrower in every frame, and
+        // for masks that fall 12 pixels short the silhouettes' taper is in doubt by 0.006 a
+        // metre (`silhouette_taper_systematic`): the large end keeps some chance of being the
+        // other, so the grip lies between the two ends' centres of gravity, nearer the right
+        // one, and its axial sigma says how far off it may be.
         for (model, grip, sigma_m) in &estimates[estimates.len() - 4..] {
             assert!(
                 (model.large_end - log.large_end).norm() < (model.large_end - log.small_end).norm(),
