@@ -3083,60 +3083,47 @@ mod tests {
 
     #[test]
     fn a_log_seen_whole_but_short_of_or_longer_than_the_assortment_is_in_doubt_along_the_axis() {
+        let (fit, config, camera, _) = four_metre_log_seen_whole();
+        // The same log's fit and model with both ends seen `half_m` from its middle.
+        let seen_whole = |half_m: f64, config: &FusedConfig| {
+            let mut cut = fit;
+            cut.s_range_m = [-half_m, half_m];
+            let ends = [cut.axis_point(-half_m), cut.axis_point(half_m)];
+            let model = whole_log(&cut, &ends, config, Some(0.007)).unwrap();
+            assert_eq!(model.ends_seen, [true, true]);
+            (cut, model)
+        };
+        let axial_sigma_m = |half_m: f64| {
+            let (cut, model) = seen_whole(half_m, &config);
+            grip_of(&model, &cut, None, 0.0, &[], &camera, &config)
+                .unwrap()
+                .sigma_m[1]
+        };
         // Both ends seen, 4 m: only the seen ends' error along the axis.
-        let (fit, config, camera, seen) = four_metre_log_seen_whole();
-        let whole = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
-        let sure = grip_of(&whole, &fit, None, 0.0, &[], &camera, &config).unwrap();
-        assert!(sure.sigma_m[1] < 0.06, "{:?}", sure.sigma_m);
+        let sure = axial_sigma_m(2.0);
+        assert!(sure < 0.06, "{sure}");
         // Both "seen", 3 m of a 4 m assortment (a mask cut short): the centre of gravity is
         // half a metre to one side or the other, far over the proposal's limit.
-        let mut short = fit;
-        short.s_range_m = [-1.5, 1.5];
-        let short_ends = [short.axis_point(-1.5), short.axis_point(1.5)];
-        let cut = whole_log(&short, &short_ends, &config, Some(0.007)).unwrap();
-        assert_eq!(cut.ends_seen, [true, true]);
-        let doubt = grip_of(&cut, &short, None, 0.0, &[], &camera, &config).unwrap();
-        assert!(doubt.sigma_m[1] >= 0.5, "{:?}", doubt.sigma_m);
-        assert!(doubt.sigma_m[1] > config.max_sigma_m[1]);
-        // Within the length tolerance (3.85 m): no doubt added.
-        let mut near = fit;
-        near.s_range_m = [-1.925, 1.925];
-        let ends = [near.axis_point(-1.925), near.axis_point(1.925)];
-        let nearly = whole_log(&near, &ends, &config, Some(0.007)).unwrap();
-        let fine = grip_of(&nearly, &near, None, 0.0, &[], &camera, &config).unwrap();
-        assert!(
-            (fine.sigma_m[1] - sure.sigma_m[1]).abs() < 0.01,
-            "{:?}",
-            fine.sigma_m
-        );
+        let doubt = axial_sigma_m(1.5);
+        assert!(doubt >= 0.5 && doubt > config.max_sigma_m[1], "{doubt}");
         // Both "seen", 4.4 m (a mask run on over the next log's end): one end is 0.4 m past
         // the log's, which one is not known, so the centre of gravity is 0.2 m in doubt.
-        let mut long = fit;
-        long.s_range_m = [-2.2, 2.2];
-        let long_ends = [long.axis_point(-2.2), long.axis_point(2.2)];
-        let over = whole_log(&long, &long_ends, &config, Some(0.007)).unwrap();
-        assert_eq!(over.ends_seen, [true, true]);
-        let run_on = grip_of(&over, &long, None, 0.0, &[], &camera, &config).unwrap();
-        assert!(run_on.sigma_m[1] >= 0.2, "{:?}", run_on.sigma_m);
-        assert!(run_on.sigma_m[1] > config.max_sigma_m[1]);
-        // 4.15 m is within the tolerance: no doubt added.
-        let mut bit_long = fit;
-        bit_long.s_range_m = [-2.075, 2.075];
-        let ends = [bit_long.axis_point(-2.075), bit_long.axis_point(2.075)];
-        let a_bit = whole_log(&bit_long, &ends, &config, Some(0.007)).unwrap();
-        let fine = grip_of(&a_bit, &bit_long, None, 0.0, &[], &camera, &config).unwrap();
-        assert!(
-            (fine.sigma_m[1] - sure.sigma_m[1]).abs() < 0.01,
-            "{:?}",
-            fine.sigma_m
-        );
+        let run_on = axial_sigma_m(2.2);
+        assert!(run_on >= 0.2 && run_on > config.max_sigma_m[1], "{run_on}");
+        // Within the length tolerance (3.85 m, 4.15 m): no doubt added.
+        for half_m in [1.925, 2.075] {
+            let fine = axial_sigma_m(half_m);
+            assert!(
+                (fine - sure).abs() < 0.01,
+                "{half_m}: {fine} against {sure}"
+            );
+        }
         // Without a nominal length nothing is known to be missing.
         let free = FusedConfig {
             nominal_length_m: None,
             ..config
         };
-        let cut = whole_log(&short, &short_ends, &free, Some(0.007)).unwrap();
-        assert_eq!(cut.ends_seen, [true, true]);
+        let (short, cut) = seen_whole(1.5, &free);
         let unknown = grip_of(&cut, &short, None, 0.0, &[], &camera, &free).unwrap();
         assert!(unknown.sigma_m[1] < 0.06, "{:?}", unknown.sigma_m);
     }
