@@ -255,7 +255,10 @@ const CONTACT_GAP_SHARE: [f64; 2] = [0.5, 0.1];
 const SIGMA_END_M: f64 = 0.03;
 /// ... and the part that grows with the depth noise at the grip's range, as a share of one
 /// pixel's depth sigma there (`FusedConfig::depth_sigma_at_1m_m`): the end is a quantile of
-/// noisy voxels, and seen end-on the noise lies along the axis.
+/// noisy voxels, and seen end-on the noise lies along the axis. The share grows with how far
+/// the masks are grown back ([`depth_shares`]): growth takes the pixels within the surface
+/// gate, which widens with the depth noise, so a grown mask runs on past an end by more where
+/// the depth is noisier. This is the share at the shipped model's 12 pixels...
 ///
 /// This share, [`RADIAL_DEPTH_SHARE`] and the floors were chosen on calibration worlds that
 /// the evaluation does not score (`--seed 1` of sparse and unorganized, seeds 1-3 of dense):
@@ -264,10 +267,36 @@ const SIGMA_END_M: f64 = 0.03;
 /// ends are seen end-on; the radial errors from 2.6 cm at 4-5 m to 8-10 cm at 8-14 m, while
 /// the sigmas stayed at the 2.5 cm floor (docs/evaluation.md, "Calibration").
 const END_DEPTH_SHARE: f64 = 0.5;
+/// ... and the least of it, for masks grown by much less (the oracle's 4 pixels): at 0.5 the
+/// oracle's proposable grips on the sparse row and the unorganized pile, logs seen whole,
+/// were 3 cm off along the axis (median) under sigmas of 7-8 cm, 92 and 90 % within one sigma
+/// (each log weighted equally; the 21 calibration worlds and the three scored runs,
+/// docs/evaluation.md, "Calibration").
+const END_DEPTH_SHARE_LEAST: f64 = 0.2;
 /// The part of the radial uncertainty that grows with the depth noise, likewise: a one-sided
 /// surface fit couples the axis's depth with the radius, and the stereo error that a block of
-/// pixels shares does not average out over a frame.
+/// pixels shares does not average out over a frame. A mask grown farther takes more pixels at
+/// the log's edges, where the gate lets the depth noise in. The share at the shipped model's
+/// 12 pixels...
 const RADIAL_DEPTH_SHARE: f64 = 0.2;
+/// ... and the least of it: at 0.2 the oracle's proposable grips were 82 % within one radial
+/// sigma (each log weighted equally; 55 logs of the same runs), the depth share making most
+/// of the sigma beyond 6 m (3.4 of 4.0 cm at 7-8 m, errors 2.5 cm RMS there).
+const RADIAL_DEPTH_SHARE_LEAST: f64 = 0.16;
+
+/// The shares of one pixel's depth sigma that go into the radial sigma and into a seen end's
+/// sigma along the axis, for masks grown by `mask_grow_px`: in proportion to the growth
+/// relative to the shipped model's ([`crate::segment::onnx::MASK_SHORTFALL_PX`], for which
+/// [`RADIAL_DEPTH_SHARE`] and [`END_DEPTH_SHARE`] were measured), and never under the least
+/// shares, measured with the oracle's 4 pixels. Two segmenters are all these rest on: another
+/// segmenter's masks need their own calibration (`loggrip-edge calibration`).
+fn depth_shares(mask_grow_px: u32) -> [f64; 2] {
+    let relative = f64::from(mask_grow_px) / f64::from(crate::segment::onnx::MASK_SHORTFALL_PX);
+    [
+        RADIAL_DEPTH_SHARE_LEAST.max(RADIAL_DEPTH_SHARE * relative),
+        END_DEPTH_SHARE_LEAST.max(END_DEPTH_SHARE * relative),
+    ]
+}
 /// Spread of real log lengths around the nominal one (m).
 const SIGMA_LENGTH_M: f64 = 0.05;
 /// How far beyond an end (m) the background is probed: three rows of probes, each across the
@@ -1987,7 +2016,7 @@ fn grip_of(
     let vertical = axial.cross(&radial);
     let var = |v: &Vector3<f64>| (v.transpose() * cov * v)[(0, 0)].max(0.0);
     let depth_sigma = config.depth_sigma_at_1m_m * (point - camera_in_world).norm_squared();
-    let seen_end = SIGMA_END_M.hypot(END_DEPTH_SHARE * depth_sigma);
+    let seen_end = SIGMA_END_M.hypot(depth_shares(config.mask_grow_px)[1] * depth_sigma);
     let end_sigma = match whole.ends_seen {
         // Both ends seen, yet shorter or longer than a log of the assortment: one of them is
         // not where the log ends (a mask cut short where the model lost the log, an occluder
@@ -2022,7 +2051,7 @@ fn grip_of(
         }
         None => [SIGMA_FLOOR_UNSUPPORTED_M; 2],
     };
-    let floor_r = floor_r.hypot(RADIAL_DEPTH_SHARE * depth_sigma);
+    let floor_r = floor_r.hypot(depth_shares(config.mask_grow_px)[0] * depth_sigma);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
     // At least as uncertain as the recent grips wander.
     let sigma_m = [
@@ -3221,6 +3250,68 @@ mod tests {
             "{unsupported:?}"
         );
         assert!(unsupported[0] > config.max_sigma_m[0]);
+    }
+
+    #[test]
+    fn masks_grown_less_let_less_of_the_depth_noise_into_the_radial_and_end_sigmas() {
+        // The shares measured with the shipped model's 12 pixels hold there to the bit (its
+        // sigmas do not change); the oracle's 4 pixels and whole masks get the least; farther
+        // growth more.
+        let bits = |shares: [f64; 2]| shares.map(f64::to_bits);
+        let model_px = crate::segment::onnx::MASK_SHORTFALL_PX;
+        assert_eq!(
+            bits(depth_shares(model_px)),
+            bits([RADIAL_DEPTH_SHARE, END_DEPTH_SHARE])
+        );
+        let least = bits([RADIAL_DEPTH_SHARE_LEAST, END_DEPTH_SHARE_LEAST]);
+        assert_eq!(bits(depth_shares(4)), least);
+        assert_eq!(bits(depth_shares(0)), least);
+        let twice = depth_shares(2 * model_px);
+        assert!((twice[0] - 0.4).abs() < 1e-12 && (twice[1] - 1.0).abs() < 1e-12);
+        // The 4 m log resting on the ground, seen whole from 8 m.
+        let (fit, _, _, seen) = four_metre_log_seen_whole();
+        let camera = Point3::new(1.0, -6.0, 2.0);
+        let plane = GroundPlane {
+            normal: Vector3::z(),
+            offset_m: 0.3 - 0.12,
+            inliers: 100,
+        };
+        let grip = |mask_grow_px: u32| {
+            let config = FusedConfig {
+                mask_grow_px,
+                ..FusedConfig::default()
+            };
+            let known = whole_log(&fit, &seen, &config, Some(0.007)).unwrap();
+            grip_of(&known, &fit, Some(&plane), 0.0, &[], &camera, &config).unwrap()
+        };
+        let (model, oracle) = (grip(model_px), grip(4));
+        assert_eq!(model.point, oracle.point, "the grip does not move");
+        let config = FusedConfig::default();
+        let depth_sigma = config.depth_sigma_at_1m_m * (model.point - camera).norm_squared();
+        assert!(depth_sigma > 0.1, "{depth_sigma}");
+        // Across: the floor's depth part, and nothing else, differs.
+        let radial_gap = model.sigma_m[0].powi(2) - oracle.sigma_m[0].powi(2);
+        let expected =
+            (RADIAL_DEPTH_SHARE.powi(2) - RADIAL_DEPTH_SHARE_LEAST.powi(2)) * depth_sigma.powi(2);
+        assert!(
+            (radial_gap - expected).abs() < 1e-9,
+            "{radial_gap} against {expected}"
+        );
+        // Along the axis both seen ends are surer, by their depth part.
+        let seen_end = |share: f64| SIGMA_END_M.hypot(share * depth_sigma) / 2.0_f64.sqrt();
+        let axial_gap = model.sigma_m[1].powi(2) - oracle.sigma_m[1].powi(2);
+        let expected = seen_end(END_DEPTH_SHARE).powi(2) - seen_end(END_DEPTH_SHARE_LEAST).powi(2);
+        assert!(
+            (axial_gap - expected).abs() < 1e-9,
+            "{axial_gap} against {expected}"
+        );
+        assert!(
+            oracle.sigma_m[1] < model.sigma_m[1] - 0.01,
+            "{:?}",
+            oracle.sigma_m
+        );
+        // Up: the same.
+        assert!((model.sigma_m[2] - oracle.sigma_m[2]).abs() < 1e-12);
     }
 
     #[test]
