@@ -291,11 +291,25 @@ const RADIAL_DEPTH_SHARE_LEAST: f64 = 0.16;
 /// shares, measured with the oracle's 4 pixels. Two segmenters are all these rest on: another
 /// segmenter's masks need their own calibration (`loggrip-edge calibration`).
 fn depth_shares(mask_grow_px: u32) -> [f64; 2] {
-    let relative = f64::from(mask_grow_px) / f64::from(crate::segment::onnx::MASK_SHORTFALL_PX);
+    let relative = growth_relative_to_model(mask_grow_px);
     [
         RADIAL_DEPTH_SHARE_LEAST.max(RADIAL_DEPTH_SHARE * relative),
         END_DEPTH_SHARE_LEAST.max(END_DEPTH_SHARE * relative),
     ]
+}
+
+/// The depth noise's parts (m) in the radial sigma and in a seen end's sigma along the axis,
+/// for a grip `camera_to_grip` from the camera.
+fn depth_noise_m(config: &FusedConfig, camera_to_grip: &Vector3<f64>) -> [f64; 2] {
+    let depth_sigma = config.depth_sigma_at_1m_m * camera_to_grip.norm_squared();
+    depth_shares(config.mask_grow_px).map(|share| share * depth_sigma)
+}
+
+/// How far masks grown by `mask_grow_px` are grown, relative to the shipped model's shortfall
+/// ([`crate::segment::onnx::MASK_SHORTFALL_PX`]), for which the terms that grow with the
+/// growth ([`depth_shares`], [`silhouette_taper_systematic`]) were measured: 1 there.
+fn growth_relative_to_model(mask_grow_px: u32) -> f64 {
+    f64::from(mask_grow_px) / f64::from(crate::segment::onnx::MASK_SHORTFALL_PX)
 }
 /// Spread of real log lengths around the nominal one (m).
 const SIGMA_LENGTH_M: f64 = 0.05;
@@ -386,20 +400,20 @@ const SILHOUETTES: usize = 40;
 /// the ONNX model (docs/evaluation.md), while the spread over the frames alone made such a
 /// median look certain (`taper_p_wrong` 0.00). This is the least of it...
 const SILHOUETTE_TAPER_SYSTEMATIC: f64 = 0.002;
-/// ... which grows with how far the segmenter's masks fall short of a log
-/// (`FusedConfig::mask_grow_px`), per pixel of that shortfall: masks that stop short unevenly
-/// make one half's silhouette the narrower in every frame. 0.002 at the oracle's 4 pixels (its
-/// value above), 0.006 at the shipped model's 12: on the calibration worlds' dense pile the
+/// ... which grows in proportion to how far the segmenter's masks fall short of a log
+/// (`FusedConfig::mask_grow_px`): masks that stop short unevenly make one half's silhouette
+/// the narrower in every frame. 0.002 at the oracle's 4 pixels (its value above), this at the
+/// shipped model's 12 (0.0005 a metre per pixel): on the calibration worlds' dense pile the
 /// model's masks took the large end at the small one in 612 of 3711 proposable estimates (16
 /// %, grips about 0.2 m off along the axis under axial sigmas of 8 cm), 0.002 making the doubt
 /// about the large end look small (docs/evaluation.md, "Calibration").
-const SILHOUETTE_TAPER_SYSTEMATIC_PER_SHORTFALL_PX: f64 = 0.0005;
+const SILHOUETTE_TAPER_SYSTEMATIC_AT_MODEL: f64 = 0.006;
 
 /// The error of a track's silhouette taper that is the same in every frame, for masks that
 /// fall short of a log by up to `mask_shortfall_px`.
 fn silhouette_taper_systematic(mask_shortfall_px: u32) -> f64 {
     SILHOUETTE_TAPER_SYSTEMATIC
-        .max(SILHOUETTE_TAPER_SYSTEMATIC_PER_SHORTFALL_PX * f64::from(mask_shortfall_px))
+        .max(SILHOUETTE_TAPER_SYSTEMATIC_AT_MODEL * growth_relative_to_model(mask_shortfall_px))
 }
 /// Sigma (m) of the radius prior from three or more silhouettes. It is far tighter than the
 /// silhouettes' own scatter (0.8 cm from frame to frame on the log below): the prior is one
@@ -2015,8 +2029,8 @@ fn grip_of(
     let radial = WORLD_UP.cross(&axial).try_normalize(1e-6)?;
     let vertical = axial.cross(&radial);
     let var = |v: &Vector3<f64>| (v.transpose() * cov * v)[(0, 0)].max(0.0);
-    let depth_sigma = config.depth_sigma_at_1m_m * (point - camera_in_world).norm_squared();
-    let seen_end = SIGMA_END_M.hypot(depth_shares(config.mask_grow_px)[1] * depth_sigma);
+    let [radial_depth_m, end_depth_m] = depth_noise_m(config, &(point - camera_in_world));
+    let seen_end = SIGMA_END_M.hypot(end_depth_m);
     let end_sigma = match whole.ends_seen {
         // Both ends seen, yet shorter or longer than a log of the assortment: one of them is
         // not where the log ends (a mask cut short where the model lost the log, an occluder
@@ -2051,7 +2065,7 @@ fn grip_of(
         }
         None => [SIGMA_FLOOR_UNSUPPORTED_M; 2],
     };
-    let floor_r = floor_r.hypot(depth_shares(config.mask_grow_px)[0] * depth_sigma);
+    let floor_r = floor_r.hypot(radial_depth_m);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
     // At least as uncertain as the recent grips wander.
     let sigma_m = [
