@@ -138,9 +138,11 @@ pub struct FusedConfig {
     /// coarsely (the whole-log model's end radii take this taper when the fit's agrees in sign
     /// or is about zero, see `centre_of_gravity_taper`). Its size also sets how far from the
     /// middle the centre of gravity may lie when the large end is in doubt, for the axial sigma
-    /// (`grip_of`). Default: Japanese cedar, 0.8-2 cm per metre in diameter
-    /// (docs/simulator.md). `None`: the taper as measured, and the model's own offset of the
-    /// centre of gravity stands for that distance.
+    /// (`grip_of`), and its sigma how far it may lie from the nominal one. Default: Japanese
+    /// cedar as the simulator draws it, 0.8-2 cm per metre in diameter, uniformly
+    /// (docs/simulator.md): 0.007 a metre in radius, sigma 0.006 / sqrt(12) = 0.0017 (the
+    /// small ends' 0.16 m floor narrows it a little more). `None`: the taper as measured, and
+    /// the model's own offset of the centre of gravity stands for that distance.
     pub nominal_taper: Option<[f64; 2]>,
     /// An instance with more than this share of its mask pixels inside better-scored
     /// instances' masks is a duplicate (a learnt segmenter's second detection of a log, or a
@@ -188,7 +190,7 @@ impl Default for FusedConfig {
             min_frames_fused: 5,
             max_axis_tilt_rad: 0.15,
             max_taper: 0.02,
-            nominal_taper: Some([0.007, 0.002]),
+            nominal_taper: Some([0.007, 0.0017]),
             max_mask_overlap: 0.6,
             bundles: Some(BundleConfig::default()),
             threads: 0,
@@ -2978,6 +2980,23 @@ mod tests {
         let model_p = p_wrong(crate::segment::onnx::MASK_SHORTFALL_PX);
         assert!((model_p - normal_cdf(-2.0 / 3.0)).abs() < 1e-3, "{model_p}");
         assert!(model_p > 0.2 && model_p < 0.3, "{model_p}");
+    }
+
+    #[test]
+    fn the_default_taper_prior_is_the_simulated_assortments() {
+        // The simulator draws a log's loss of diameter per metre uniformly: in radius that is
+        // half of it, whose mean and standard deviation the default prior states. Its sigma
+        // is how far from the nominal one the centre of gravity may lie, so a wider prior
+        // makes every axial sigma larger than the logs' spread warrants.
+        let sizes = crate::sim::scenario::LogSizes::default();
+        let [low, high] = sizes.taper_m_per_m.map(|diameter_loss| 0.5 * diameter_loss);
+        let mean = 0.5 * (low + high);
+        let sd = (high - low) / 12.0_f64.sqrt();
+        let [size, sigma] = FusedConfig::default()
+            .nominal_taper
+            .expect("a default taper prior");
+        assert!((size - mean).abs() < 1e-4, "{size} against {mean}");
+        assert!((sigma - sd).abs() < 1e-4, "{sigma} against {sd}");
     }
 
     #[test]
