@@ -15,15 +15,23 @@ import json
 import sys
 
 
-def load(paths, min_grips):
+def load(paths, min_grips, seen_end_errors=None):
+    """Rows (log key, (radial, axial, vertical) error, sigma) of the proposable candidates;
+    when `seen_end_errors` is a list, the along-axis errors of the ends their model saw
+    (`machine_end_error_m` where `ends_seen`) are appended to it."""
     rows = []
     for path in paths:
         grips = collections.Counter()
         with open(path) as f:
-            for line in f:
-                d = json.loads(line)
+            for number, line in enumerate(f, 1):
+                try:
+                    d = json.loads(line)
+                except json.JSONDecodeError as e:
+                    sys.exit(f"{path}:{number}: not a JSON line ({e})")
                 if d.get("method") != "fused":
                     continue
+                if "track" not in d:
+                    sys.exit(f"{path}:{number}: a fused line without a track")
                 grips[d["track"]] += 1
                 if not d.get("proposable") or d.get("machine_error") is None:
                     continue
@@ -31,6 +39,10 @@ def load(paths, min_grips):
                     continue
                 axial, radial, vertical = d["machine_error"]
                 rows.append(((path, d["true_log"]), (radial, axial, vertical), d["sigma"]))
+                ends = d.get("machine_end_error_m")
+                if seen_end_errors is not None and ends is not None:
+                    seen = d.get("ends_seen", [])
+                    seen_end_errors.extend(e for s, e in zip(seen, ends) if s)
     return rows
 
 

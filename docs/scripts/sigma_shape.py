@@ -14,49 +14,24 @@ files are different logs) and, over the proposable fused candidates (machine fra
 - the errors of the ends the model saw (`machine_end_error_m`): their RMS and the median of
   their size, which for a normal error is 0.674 of the RMS.
 
-docs/evaluation.md ("Calibration") quotes its output.
+docs/evaluation.md ("The taper prior's sigma is the assortment's") quotes its output. The
+rows are `calibration_logs.py`'s (every proposable line; `load`).
 """
 import collections
-import json
 import math
+import os
 import statistics
 import sys
 
-# machine_error is (axial, radial, vertical); sigma is (radial, axial, vertical).
-AXES = (("radial", 1, 0), ("axial", 0, 1), ("vertical", 2, 2))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from calibration_logs import load  # noqa: E402  (the same rows, one log key per file and log)
+
+AXES = ("radial", "axial", "vertical")
 
 
-def load(paths):
-    per_log = collections.defaultdict(list)
-    seen_end_errors = []
-    for path in paths:
-        try:
-            f = open(path)
-        except OSError as e:
-            sys.exit(f"{path}: cannot read it ({e.strerror})")
-        with f:
-            for number, line in enumerate(f, 1):
-                try:
-                    d = json.loads(line)
-                except json.JSONDecodeError as e:
-                    sys.exit(f"{path}:{number}: not a JSON line ({e})")
-                if d.get("method") != "fused" or not d.get("proposable"):
-                    continue
-                if d.get("machine_error") is None or not d.get("sigma"):
-                    continue
-                per_log[(path, d["true_log"])].append((d["machine_error"], d["sigma"]))
-                ends = d.get("machine_end_error_m")
-                if ends is not None:
-                    for seen, error in zip(d.get("ends_seen", []), ends):
-                        if seen:
-                            seen_end_errors.append(error)
-    return per_log, seen_end_errors
-
-
-def share_by_log(per_log, error_index, sigma_index, k):
+def share_by_log(per_log, axis, k):
     shares = [
-        sum(abs(error[error_index]) <= k * sigma[sigma_index] for error, sigma in rows)
-        / len(rows)
+        sum(abs(error[axis]) <= k * sigma[axis] for error, sigma in rows) / len(rows)
         for rows in per_log.values()
     ]
     return 100.0 * sum(shares) / len(shares)
@@ -73,15 +48,23 @@ def main(argv):
         del argv[at : at + 2]
     if not argv:
         sys.exit(__doc__)
-    per_log, seen_end_errors = load(argv)
+    for path in argv:
+        if not os.path.isfile(path):
+            sys.exit(f"{path}: no such file")
+    seen_end_errors = []
+    # Every proposable line: a candidate is proposable only from its track's third grip on.
+    rows = load(argv, 1, seen_end_errors)
+    per_log = collections.defaultdict(list)
+    for log, error, sigma in rows:
+        per_log[log].append((error, sigma))
     if not per_log:
         sys.exit("no proposable fused candidates with errors in these files")
     estimates = sum(len(rows) for rows in per_log.values())
     print(f"{estimates} proposable estimates of {len(per_log)} logs; within one / two sigma by log")
-    for name, error_index, sigma_index in AXES:
+    for axis, name in enumerate(AXES):
         cells = [
-            f"x{scale:g}: {share_by_log(per_log, error_index, sigma_index, scale):.1f}"
-            f" / {share_by_log(per_log, error_index, sigma_index, 2 * scale):.1f} %"
+            f"x{scale:g}: {share_by_log(per_log, axis, scale):.1f}"
+            f" / {share_by_log(per_log, axis, 2 * scale):.1f} %"
             for scale in scales
         ]
         print(f"  {name:8} " + "   ".join(cells))
