@@ -306,11 +306,14 @@ fn check_proposable_figures(report: &MethodReport, lines: &[EstimateLine]) {
     // What the lines call proposable passes the method's thresholds. Some that pass them may
     // be held back (a track with too few frames or grips yet; in these 24 frames none is since
     // the contact gap counts: the unit tests of `grip::fused` hold a track back).
+    // Along the axis the limit bounds the gate's figure too, which the fused method gives.
     let passing = |l: &&EstimateLine| {
         l.grasp_probability
             .is_some_and(|p| p >= config.min_grasp_probability)
             && l.sigma
                 .is_some_and(|s| s.iter().zip(config.max_sigma_m).all(|(s, m)| *s <= m))
+            && l.axial_gate_m
+                .is_some_and(|gate| gate <= config.max_sigma_m[1])
     };
     assert!(proposable.iter().all(passing));
     assert!(fused.iter().filter(|l| l.proposed).all(|l| l.proposable));

@@ -183,7 +183,10 @@ pub struct GraspVerdict {
     pub probability: Option<f32>,
 }
 
-/// One-sigma uncertainty of a grip point in the log frame (m).
+/// One-sigma uncertainty of a grip point in the log frame (m): along each axis the half-width
+/// that holds 68 % of the error, which for a normal error is its standard deviation (along the
+/// axis an error with two modes, the large end taken for the small one now and then, has a
+/// root mean square above it).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GripUncertainty {
     pub radial_m: f32,

@@ -105,9 +105,14 @@ pub struct EstimateLine {
     /// Distance of the surface grip point from the camera (m).
     #[serde(default)]
     pub range_m: f64,
-    /// One-sigma uncertainty (radial, axial, vertical; m), when the method reports it.
+    /// One-sigma uncertainty (radial, axial, vertical; m), when the method reports it: the
+    /// half-width of the central 68 % of the error (`GripEstimate::sigma_m`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sigma: Option<[f64; 3]>,
+    /// What the proposal's limit along the axis bounds besides the axial sigma (m), when the
+    /// method has it (`GripEstimate::axial_gate_m`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axial_gate_m: Option<f64>,
     /// Probability of a successful grip, when the method reports it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grasp_probability: Option<f64>,
@@ -163,6 +168,7 @@ impl EstimateLine {
             axis: [a.x, a.y, a.z],
             range_m: e.range_m,
             sigma: e.sigma_m,
+            axial_gate_m: e.axial_gate_m,
             grasp_probability: e.grasp_probability,
             ends_seen: e.log_model.map(|m| m.ends_seen),
             error: None,

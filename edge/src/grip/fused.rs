@@ -1719,6 +1719,7 @@ fn estimate_instance(
         ],
         log_model: Some(whole),
         sigma_m: Some(grip.sigma_m),
+        axial_gate_m: Some(grip.axial_gate_m),
         grasp_probability: Some(grip.probability),
     });
     out.may_propose = may_propose;
@@ -1759,12 +1760,18 @@ fn vanished(model: &LogModel, input: &GripInput<'_>) -> bool {
     seen >= 3 && 2 * through > seen
 }
 
-/// Whether `e`'s grasp probability and sigmas pass `config`'s thresholds.
+/// Whether `e`'s grasp probability and sigmas pass `config`'s thresholds (along the axis also
+/// its `axial_gate_m`, when known).
 fn certain(e: &GripEstimate, config: &FusedConfig) -> bool {
     e.grasp_probability
         .is_some_and(|p| p >= config.min_grasp_probability)
-        && e.sigma_m
-            .is_some_and(|s| s.iter().zip(config.max_sigma_m).all(|(s, max)| *s <= max))
+        && e.sigma_m.is_some_and(|[radial, axial, vertical]| {
+            let axial = e.axial_gate_m.map_or(axial, |gate| gate.max(axial));
+            [radial, axial, vertical]
+                .iter()
+                .zip(config.max_sigma_m)
+                .all(|(s, max)| *s <= max)
+        })
 }
 
 /// Records the ends of `fit` that this frame shows: inside the image, reached by this frame's
@@ -1945,9 +1952,70 @@ fn whole_log(
 struct Grip {
     point: Point3<f64>,
     axis_point: Point3<f64>,
-    /// Radial, axial, vertical (m).
+    /// Radial, axial, vertical (m): half-widths of the central 68.27 % of the errors.
     sigma_m: [f64; 3],
+    /// What the proposal's limit along the axis bounds (m; `GripEstimate::axial_gate_m`).
+    axial_gate_m: f64,
     probability: f64,
+}
+
+/// What the proposal's limit along the axis bounds (`GripEstimate::axial_gate_m`): the axial
+/// sigma as it was reported until [`axial_two_modes`]'s half-width, for a grip whose large end
+/// is the other one with probability `p`, the centre of gravity `offset_m` from the middle
+/// give or take `offset_sigma_m` (the taper's size), and `other_var` the rest of the variance
+/// (the fit, the seen ends).
+fn axial_gate_m(p: f64, offset_m: f64, offset_sigma_m: f64, other_var: f64) -> f64 {
+    let p = p.clamp(0.0, 1.0);
+    (other_var
+        + (1.0 - 2.0 * p).powi(2) * offset_sigma_m.powi(2)
+        + 4.0 * p * (1.0 - p) * offset_m.powi(2))
+    .max(0.0)
+    .sqrt()
+}
+
+/// Share of a normal error within one standard deviation of its mean.
+const ONE_SIGMA_SHARE: f64 = 0.682_689_492;
+
+/// The error along the axis of a grip placed as [`grip_of`] places it, when the large end is
+/// the other one with probability `p`: the centre of gravity lies `2 p offset_m` to one side
+/// of the grip (the large end right), or `2 (1 - p) offset_m` to the other (wrong), each
+/// spread normally by `spread_m` (the fit, the seen ends, the taper's size). Returns the
+/// half-width of the central 68.27 % of that error and its root mean square.
+///
+/// Reported as one sigma (until this half-width; the root mean square with the taper's size
+/// counted (1 - 2p)^2 times, which the proposal's limit still bounds), the root mean square
+/// over-covered: on the 24 calibration worlds
+/// with the oracle's masks (docs/evaluation.md, "Calibration"), the grips whose large end was
+/// right and whose seen ends were within 10 cm of the log's, 89 % of those proposable, were
+/// 4.1 cm off along the axis (root mean square) under sigmas of 6.1 cm, 83 % within one; the
+/// ends' part of those errors was 2.5 cm against 3.0 cm of sigma, the rest, the centre of
+/// gravity's offset, 3.2 cm against 5.3 cm. The doubt about the large end had the rest: a
+/// chance of a few per cent of an error of 25 cm moves the root mean square by centimetres
+/// and the 68 % half-width by millimetres.
+fn axial_two_modes(p: f64, offset_m: f64, spread_m: f64) -> [f64; 2] {
+    let p = p.clamp(0.0, 1.0);
+    let flip_var = 4.0 * p * (1.0 - p) * offset_m * offset_m;
+    let rms = (spread_m * spread_m + flip_var).sqrt();
+    if flip_var <= 0.0 || spread_m <= 0.0 {
+        return [if flip_var > 0.0 { rms } else { spread_m }, rms];
+    }
+    let (right, wrong) = (2.0 * p * offset_m, 2.0 * (1.0 - p) * offset_m);
+    let within = |w: f64| {
+        let mode = |centre: f64| {
+            normal_cdf((w - centre) / spread_m) - normal_cdf((-w - centre) / spread_m)
+        };
+        (1.0 - p) * mode(right) + p * mode(wrong)
+    };
+    let (mut lo, mut hi) = (0.0, wrong + 6.0 * spread_m);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if within(mid) < ONE_SIGMA_SHARE {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    [hi, rms]
 }
 
 /// World up made perpendicular to `axis` (unit); `None` for a vertical axis.
@@ -1989,9 +2057,10 @@ fn grip_of(
     // lies. With probability `taper_p_wrong` the other end is: the centre of gravity is then
     // as far on the other side as a log of the nominal taper puts it (`nominal_offset`), else
     // that far on this side (the model's own offset when no nominal taper is set). The grip
-    // goes to the mean of the two, (1 - 2p) times the offset from the middle, and the mean
-    // square of the error along the axis is 4 p (1 - p) times its square: a log whose large
-    // end is an even chance is gripped at its middle, as uncertain as the offset.
+    // goes to the mean of the two, (1 - 2p) times the offset from the middle, and the error
+    // along the axis has two modes, 2 p and 2 (1 - p) times the offset to either side
+    // ([`axial_two_modes`]): a log whose large end is an even chance is gripped at its
+    // middle, as uncertain as the offset.
     // The nominal taper's size is a mean: a log that tapers one sigma more or less has its
     // centre of gravity `offset_sigma` farther from or nearer to the middle.
     let offset = (from_small - 0.5 * length).abs();
@@ -2006,8 +2075,6 @@ fn grip_of(
         });
     let p = taper_p_wrong.clamp(0.0, 1.0);
     let s_cog = s_small + sign * (0.5 * length + (1.0 - 2.0 * p) * nominal_offset);
-    let flip_var = 4.0 * p * (1.0 - p) * nominal_offset.powi(2)
-        + (1.0 - 2.0 * p).powi(2) * offset_sigma.powi(2);
     // The grip point as a function of the fit's parameters, for the uncertainty.
     let grip_at = |delta: &Vector6<f64>| -> Option<Point3<f64>> {
         let (c, d, r0, k) = fit.perturbed(delta);
@@ -2070,11 +2137,12 @@ fn grip_of(
     let floor_r = floor_r.hypot(radial_depth_m);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
     // At least as uncertain as the recent grips wander.
+    let other_var = var(&axial) + end_sigma * end_sigma;
+    let spread = (other_var + offset_sigma * offset_sigma).sqrt();
+    let gate = axial_gate_m(p, nominal_offset, offset_sigma, other_var);
     let sigma_m = [
         (var(&radial) + floor_r * floor_r).sqrt().max(scatter[0]),
-        (var(&axial) + end_sigma * end_sigma + flip_var)
-            .sqrt()
-            .max(scatter[1]),
+        axial_two_modes(p, nominal_offset, spread)[0].max(scatter[1]),
         (var(&vertical) + floor_v * floor_v).sqrt().max(scatter[2]),
     ];
     // Axis direction uncertainty: the tilt parameters (a1, a2) projected on radial / vertical.
@@ -2095,6 +2163,7 @@ fn grip_of(
         point,
         axis_point,
         sigma_m,
+        axial_gate_m: gate.max(scatter[1]),
         probability,
     })
 }
@@ -2534,7 +2603,8 @@ mod tests {
                 .first()
             {
                 let sigma_m = e.sigma_m.expect("sigmas");
-                estimates.push((e.log_model.expect("model"), e.grip_point_in_world, sigma_m));
+                let gate_m = e.axial_gate_m.expect("an axial gate").max(sigma_m[1]);
+                estimates.push((e.log_model.expect("model"), e.grip_point_in_world, gate_m));
             }
         }
         assert!(estimates.len() >= 6, "{} estimates", estimates.len());
@@ -2542,17 +2612,18 @@ mod tests {
         // for masks that fall 12 pixels short the silhouettes' taper is in doubt by 0.006 a
         // metre (`silhouette_taper_systematic`): the large end keeps some chance of being the
         // other, so the grip lies between the two ends' centres of gravity, nearer the right
-        // one, and its axial sigma says how far off it may be.
-        for (model, grip, sigma_m) in &estimates[estimates.len() - 4..] {
+        // one, and the axial figure the proposal's limit bounds says how far off it may be (its
+        // one sigma, the 68 % half-width of an error with two modes, was 1.6 mm short of the
+        // 7.1 cm here).
+        for (model, grip, gate_m) in &estimates[estimates.len() - 4..] {
             assert!(
                 (model.large_end - log.large_end).norm() < (model.large_end - log.small_end).norm(),
                 "the large end taken at the small one: {model:?}"
             );
             let along_m = (grip - truth).dot(&axis);
             assert!(
-                along_m.abs() < 0.1 && along_m.abs() < sigma_m[1],
-                "grip {along_m} m off along the log, axial sigma {}: {model:?}",
-                sigma_m[1]
+                along_m.abs() < 0.1 && along_m.abs() < *gate_m,
+                "grip {along_m} m off along the log, axial gate {gate_m}: {model:?}",
             );
         }
     }
@@ -2938,6 +3009,11 @@ mod tests {
         e.sigma_m = Some([0.02, 0.2, 0.01]);
         assert!(!estimator.proposable(&e), "axial sigma over 10 cm");
         e.sigma_m = Some([0.02, 0.05, 0.01]);
+        // Most of the time 5 cm off, now and then far more: the limit bounds the gate's figure.
+        e.axial_gate_m = Some(0.12);
+        assert!(!estimator.proposable(&e), "axial gate over 10 cm");
+        e.axial_gate_m = Some(0.08);
+        assert!(estimator.proposable(&e));
         e.grasp_probability = Some(0.5);
         assert!(!estimator.proposable(&e), "probability under 0.9");
         e.grasp_probability = Some(0.99);
@@ -3459,6 +3535,74 @@ mod tests {
             "{radial}"
         );
         assert!(axial.abs() < 1e-12 && vertical.abs() < 1e-12);
+    }
+
+    /// Share of `p`'s two-mode error (as [`axial_two_modes`] describes it) within `w`, by
+    /// sampling: 200 000 draws of a fixed generator.
+    fn sampled_share_within(p: f64, offset_m: f64, spread_m: f64, w: f64) -> f64 {
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut uniform = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let n = 200_000;
+        let mut within = 0;
+        for _ in 0..n {
+            // Box-Muller.
+            let (u1, u2) = (uniform().max(1e-300), uniform());
+            let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+            let centre = if uniform() < p {
+                -2.0 * (1.0 - p) * offset_m
+            } else {
+                2.0 * p * offset_m
+            };
+            within += usize::from((centre + spread_m * z).abs() <= w);
+        }
+        within as f64 / f64::from(n)
+    }
+
+    #[test]
+    fn the_axial_sigma_holds_68_percent_of_an_error_with_two_modes() {
+        // No doubt about the large end: a normal error, its sigma the spread.
+        let bits = |x: [f64; 2]| x.map(f64::to_bits);
+        assert_eq!(bits(axial_two_modes(0.0, 0.12, 0.04)), bits([0.04, 0.04]));
+        assert_eq!(bits(axial_two_modes(0.3, 0.0, 0.04)), bits([0.04, 0.04]));
+        // The gate's figure is the half-width's spread without doubt, and with an even chance
+        // the offset and what else there is.
+        assert!((axial_gate_m(0.0, 0.12, 0.03, 0.0016) - 0.05).abs() < 1e-12);
+        assert!((axial_gate_m(0.5, 0.12, 0.03, 0.0025) - 0.13).abs() < 1e-12);
+        for (p, offset, spread) in [
+            (0.01, 0.12, 0.04),
+            (0.05, 0.12, 0.04),
+            (0.2, 0.12, 0.045),
+            (0.5, 0.12, 0.03),
+            (0.9, 0.15, 0.02),
+        ] {
+            let [sigma, rms] = axial_two_modes(p, offset, spread);
+            // The root mean square is the mixture's.
+            let expected = (spread * spread + 4.0 * p * (1.0 - p) * offset * offset).sqrt();
+            assert!((rms - expected).abs() < 1e-12, "{p}: {rms} {expected}");
+            // The half-width holds 68.27 % of the draws (sampling error about 0.1 %).
+            let share = sampled_share_within(p, offset, spread, sigma);
+            assert!(
+                (share - ONE_SIGMA_SHARE).abs() < 0.005,
+                "{p}: {share} within {sigma}"
+            );
+            // Never under the spread of a mode; under the root mean square while the doubt is
+            // small (an even chance of an offset much larger than the spread puts most errors
+            // near the offset, and the half-width past it).
+            assert!(sigma >= spread * 0.99, "{p}: {sigma} {spread}");
+            assert!(p > 0.25 || sigma <= rms, "{p}: {sigma} {rms}");
+        }
+        // A few per cent of doubt adds centimetres to the root mean square, millimetres to
+        // the half-width.
+        let [sigma, rms] = axial_two_modes(0.03, 0.12, 0.04);
+        assert!(sigma < 0.045 && rms > 0.055, "{sigma} {rms}");
+        // An even chance: the error is the offset to either side.
+        let [sigma, _] = axial_two_modes(0.5, 0.12, 0.01);
+        assert!((sigma - 0.12).abs() < 0.01, "{sigma}");
     }
 
     #[test]

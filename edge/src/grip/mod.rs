@@ -245,8 +245,19 @@ pub struct GripEstimate {
     /// The whole log as the method models it, when it does (the fused method).
     pub log_model: Option<fused::LogModel>,
     /// One-sigma uncertainty of the grip point along radial, axial and vertical (m), when the
-    /// method knows it.
+    /// method knows it: the half-width of the central 68.27 % of the error, which for a normal
+    /// error is its standard deviation. Along the axis the fused method's error can have two
+    /// modes (the large end taken for the small one), and then this is usually less than the
+    /// error's root mean square.
     pub sigma_m: Option<[f64; 3]>,
+    /// What the proposal's limit along the axis (`FusedConfig::max_sigma_m`) bounds besides
+    /// `sigma_m`'s (m), when the method has it: the fused method's axial sigma as it was
+    /// reported before the half-width, a root mean square with the doubt about the large end
+    /// in it, so that a grip off by 25 cm one time in five is not proposed. Its taper-size
+    /// term counts (1 - 2p)^2 times, p that doubt, where the error's root mean square counts it
+    /// once: counted once, the limit withheld two thirds of the model's dense proposals (33 to
+    /// 11) for no smaller error (docs/evaluation.md, "Calibration").
+    pub axial_gate_m: Option<f64>,
     /// Probability that the grapple closes around the log at this estimate, when known.
     pub grasp_probability: Option<f64>,
 }
@@ -421,6 +432,7 @@ pub(crate) mod tests {
             extent_m: [4.0, 0.3, 0.1],
             log_model: None,
             sigma_m: None,
+            axial_gate_m: None,
             grasp_probability: None,
         }
     }

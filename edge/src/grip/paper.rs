@@ -251,6 +251,7 @@ impl GripEstimator for PaperEstimator {
                 extent_m: geometry.extent_m,
                 log_model: None,
                 sigma_m: None,
+                axial_gate_m: None,
                 grasp_probability: None,
             });
         }
