@@ -1982,16 +1982,14 @@ const ONE_SIGMA_SHARE: f64 = 0.682_689_492;
 /// spread normally by `spread_m` (the fit, the seen ends, the taper's size). Returns the
 /// half-width of the central 68.27 % of that error and its root mean square.
 ///
-/// Reported as one sigma (until this half-width; the root mean square with the taper's size
-/// counted (1 - 2p)^2 times, which the proposal's limit still bounds), the root mean square
-/// over-covered: on the 24 calibration worlds
-/// with the oracle's masks (docs/evaluation.md, "Calibration"), the grips whose large end was
-/// right and whose seen ends were within 10 cm of the log's, 89 % of those proposable, were
-/// 4.1 cm off along the axis (root mean square) under sigmas of 6.1 cm, 83 % within one; the
-/// ends' part of those errors was 2.5 cm against 3.0 cm of sigma, the rest, the centre of
-/// gravity's offset, 3.2 cm against 5.3 cm. The doubt about the large end had the rest: a
-/// chance of a few per cent of an error of 25 cm moves the root mean square by centimetres
-/// and the 68 % half-width by millimetres.
+/// Reported as one sigma, the root mean square (the taper's size counted (1 - 2p)^2 times in
+/// it; the proposal's limit still bounds that, [`axial_gate_m`]) held too many errors: with the
+/// oracle's masks on the 24 calibration worlds (docs/evaluation.md, "Calibration"), the
+/// proposable grips whose large end was right and whose seen ends were within 10 cm of the
+/// log's (86 % of them) were 4.1 cm off along the axis (root mean square) under sigmas of 6.1
+/// cm, 84 % within one by log. A chance of a few per cent of an error of 25 cm adds
+/// centimetres to the root mean square (3 cm in quadrature on the three scored runs and dense
+/// 12, from a temporary build that printed the terms) and millimetres to the 68 % half-width.
 fn axial_two_modes(p: f64, offset_m: f64, spread_m: f64) -> [f64; 2] {
     let p = p.clamp(0.0, 1.0);
     let flip_var = 4.0 * p * (1.0 - p) * offset_m * offset_m;
