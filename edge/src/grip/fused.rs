@@ -1980,7 +1980,7 @@ const ONE_SIGMA_SHARE: f64 = 0.682_689_492;
 /// the other one with probability `p`: the centre of gravity lies `2 p offset_m` to one side
 /// of the grip (the large end right), or `2 (1 - p) offset_m` to the other (wrong), each
 /// spread normally by `spread_m` (the fit, the seen ends, the taper's size). Returns the
-/// half-width of the central 68.27 % of that error and its root mean square.
+/// half-width of the central 68.27 % of that error.
 ///
 /// Reported as one sigma, the root mean square (the taper's size counted (1 - 2p)^2 times in
 /// it; the proposal's limit still bounds that, [`axial_gate_m`]) held too many errors: with the
@@ -1990,12 +1990,12 @@ const ONE_SIGMA_SHARE: f64 = 0.682_689_492;
 /// cm, 84 % within one by log. A chance of a few per cent of an error of 25 cm adds
 /// centimetres to the root mean square (3 cm in quadrature on the three scored runs and dense
 /// 12, from a temporary build that printed the terms) and millimetres to the 68 % half-width.
-fn axial_two_modes(p: f64, offset_m: f64, spread_m: f64) -> [f64; 2] {
+fn axial_two_modes(p: f64, offset_m: f64, spread_m: f64) -> f64 {
     let p = p.clamp(0.0, 1.0);
     let flip_var = 4.0 * p * (1.0 - p) * offset_m * offset_m;
-    let rms = (spread_m * spread_m + flip_var).sqrt();
     if flip_var <= 0.0 || spread_m <= 0.0 {
-        return [if flip_var > 0.0 { rms } else { spread_m }, rms];
+        // One mode, or two points: the root mean square.
+        return (spread_m * spread_m + flip_var).sqrt();
     }
     let (right, wrong) = (2.0 * p * offset_m, 2.0 * (1.0 - p) * offset_m);
     let within = |w: f64| {
@@ -2013,7 +2013,7 @@ fn axial_two_modes(p: f64, offset_m: f64, spread_m: f64) -> [f64; 2] {
             hi = mid;
         }
     }
-    [hi, rms]
+    hi
 }
 
 /// World up made perpendicular to `axis` (unit); `None` for a vertical axis.
@@ -2134,13 +2134,13 @@ fn grip_of(
     };
     let floor_r = floor_r.hypot(radial_depth_m);
     let scatter = scatter_m(earlier_grips_in_world, &point, [&radial, &axial, &vertical]);
-    // At least as uncertain as the recent grips wander.
     let other_var = var(&axial) + end_sigma * end_sigma;
     let spread = (other_var + offset_sigma * offset_sigma).sqrt();
     let gate = axial_gate_m(p, nominal_offset, offset_sigma, other_var);
+    // At least as uncertain as the recent grips wander.
     let sigma_m = [
         (var(&radial) + floor_r * floor_r).sqrt().max(scatter[0]),
-        axial_two_modes(p, nominal_offset, spread)[0].max(scatter[1]),
+        axial_two_modes(p, nominal_offset, spread).max(scatter[1]),
         (var(&vertical) + floor_v * floor_v).sqrt().max(scatter[2]),
     ];
     // Axis direction uncertainty: the tilt parameters (a1, a2) projected on radial / vertical.
@@ -3564,9 +3564,14 @@ mod tests {
     #[test]
     fn the_axial_sigma_holds_68_percent_of_an_error_with_two_modes() {
         // No doubt about the large end: a normal error, its sigma the spread.
-        let bits = |x: [f64; 2]| x.map(f64::to_bits);
-        assert_eq!(bits(axial_two_modes(0.0, 0.12, 0.04)), bits([0.04, 0.04]));
-        assert_eq!(bits(axial_two_modes(0.3, 0.0, 0.04)), bits([0.04, 0.04]));
+        assert_eq!(
+            axial_two_modes(0.0, 0.12, 0.04).to_bits(),
+            0.04_f64.to_bits()
+        );
+        assert_eq!(
+            axial_two_modes(0.3, 0.0, 0.04).to_bits(),
+            0.04_f64.to_bits()
+        );
         // The gate's figure is the half-width's spread without doubt, and with an even chance
         // the offset and what else there is.
         assert!((axial_gate_m(0.0, 0.12, 0.03, 0.0016) - 0.05).abs() < 1e-12);
@@ -3578,10 +3583,9 @@ mod tests {
             (0.5, 0.12, 0.03),
             (0.9, 0.15, 0.02),
         ] {
-            let [sigma, rms] = axial_two_modes(p, offset, spread);
-            // The root mean square is the mixture's.
-            let expected = (spread * spread + 4.0 * p * (1.0 - p) * offset * offset).sqrt();
-            assert!((rms - expected).abs() < 1e-12, "{p}: {rms} {expected}");
+            let sigma = axial_two_modes(p, offset, spread);
+            // The mixture's root mean square.
+            let rms = (spread * spread + 4.0 * p * (1.0 - p) * offset * offset).sqrt();
             // The half-width holds 68.27 % of the draws (sampling error about 0.1 %).
             let share = sampled_share_within(p, offset, spread, sigma);
             assert!(
@@ -3596,10 +3600,11 @@ mod tests {
         }
         // A few per cent of doubt adds centimetres to the root mean square, millimetres to
         // the half-width.
-        let [sigma, rms] = axial_two_modes(0.03, 0.12, 0.04);
+        let sigma = axial_two_modes(0.03, 0.12, 0.04);
+        let rms = (0.04_f64.powi(2) + 4.0 * 0.03 * 0.97 * 0.12_f64.powi(2)).sqrt();
         assert!(sigma < 0.045 && rms > 0.055, "{sigma} {rms}");
         // An even chance: the error is the offset to either side.
-        let [sigma, _] = axial_two_modes(0.5, 0.12, 0.01);
+        let sigma = axial_two_modes(0.5, 0.12, 0.01);
         assert!((sigma - 0.12).abs() < 0.01, "{sigma}");
     }
 

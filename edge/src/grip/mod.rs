@@ -256,7 +256,8 @@ pub struct GripEstimate {
     /// in it, so that a grip off by 25 cm one time in five is not proposed. Its taper-size
     /// term counts (1 - 2p)^2 times, p that doubt, where the error's root mean square counts it
     /// once: counted once, the limit withheld two thirds of the model's dense proposals (33 to
-    /// 11) for no smaller error (docs/evaluation.md, "Calibration").
+    /// 11) for no smaller error (docs/evaluation.md, "The axial sigma holds 68 % of an error
+    /// with two modes").
     pub axial_gate_m: Option<f64>,
     /// Probability that the grapple closes around the log at this estimate, when known.
     pub grasp_probability: Option<f64>,
