@@ -15,10 +15,23 @@ import json
 import sys
 
 
-def load(paths, min_grips, seen_end_errors=None):
+def what_went_wrong(line):
+    """A proposable line's group: "large end wrong", "a seen end 10 cm off" (or more, along the
+    axis), "ends right" (both seen, neither off) or "an end unseen"."""
+    if line.get("large_end_wrong"):
+        return "large end wrong"
+    seen = line.get("ends_seen") or [False, False]
+    ends = line.get("machine_end_error_m") or [0.0, 0.0]
+    if any(s and abs(e) > 0.1 for s, e in zip(seen, ends)):
+        return "a seen end 10 cm off"
+    return "ends right" if all(seen) else "an end unseen"
+
+
+def load(paths, min_grips, seen_end_errors=None, groups=None):
     """Rows (log key, (radial, axial, vertical) error, sigma) of the proposable candidates;
     when `seen_end_errors` is a list, the along-axis errors of the ends their model saw
-    (`machine_end_error_m` where `ends_seen`) are appended to it."""
+    (`machine_end_error_m` where `ends_seen`) are appended to it, and when `groups` is a list,
+    each row's `what_went_wrong` (one per row, in order)."""
     rows = []
     for path in paths:
         grips = collections.Counter()
@@ -39,6 +52,8 @@ def load(paths, min_grips, seen_end_errors=None):
                     continue
                 axial, radial, vertical = d["machine_error"]
                 rows.append(((path, d["true_log"]), (radial, axial, vertical), d["sigma"]))
+                if groups is not None:
+                    groups.append(what_went_wrong(d))
                 ends = d.get("machine_end_error_m")
                 if seen_end_errors is not None and ends is not None:
                     seen = d.get("ends_seen", [])

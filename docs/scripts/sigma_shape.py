@@ -12,9 +12,13 @@ files are different logs) and, over the proposable fused candidates (machine fra
   (logs are keyed by `true_log`, the world frame's match, where `loggrip-edge calibration`
   keys the machine frame's, so the two may differ by a log);
 - the errors of the ends the model saw (`machine_end_error_m`): their RMS and the median of
-  their size, which for a normal error is 0.674 of the RMS.
+  their size, which for a normal error is 0.674 of the RMS;
+- along the axis, by what went wrong (`calibration_logs.what_went_wrong`: the large end taken
+  for the small one, a seen end 10 cm or more off, both ends seen and right, an end unseen):
+  the estimates and logs, the share within one sigma by log and the RMS of error and of sigma.
 
-docs/evaluation.md ("The taper prior's sigma is the assortment's") quotes its output. The
+docs/evaluation.md ("The taper prior's sigma is the assortment's", "The axial sigma holds 68 %
+of an error with two modes") quotes its output. The
 rows are `calibration_logs.py`'s (every proposable line; `load`).
 """
 import collections
@@ -51,9 +55,9 @@ def main(argv):
     for path in argv:
         if not os.path.isfile(path):
             sys.exit(f"{path}: no such file")
-    seen_end_errors = []
+    seen_end_errors, groups = [], []
     # Every proposable line: a candidate is proposable only from its track's third grip on.
-    rows = load(argv, 1, seen_end_errors)
+    rows = load(argv, 1, seen_end_errors, groups)
     per_log = collections.defaultdict(list)
     for log, error, sigma in rows:
         per_log[log].append((error, sigma))
@@ -74,6 +78,21 @@ def main(argv):
         print(
             f"seen ends: {len(seen_end_errors)}, RMS {rms:.3f} m, median size {median:.3f} m"
             f" ({median / rms:.2f} of the RMS; 0.67 for a normal error)"
+        )
+    print("along the axis, by what went wrong:")
+    for group in ("ends right", "a seen end 10 cm off", "large end wrong", "an end unseen"):
+        members = [row for row, g in zip(rows, groups) if g == group]
+        if not members:
+            continue
+        by_log = collections.defaultdict(list)
+        for log, error, sigma in members:
+            by_log[log].append((error, sigma))
+        within = share_by_log(by_log, 1, 1.0)
+        error_rms = math.sqrt(sum(e[1] ** 2 for _, e, _ in members) / len(members))
+        sigma_rms = math.sqrt(sum(s[1] ** 2 for _, _, s in members) / len(members))
+        print(
+            f"  {group:21} {len(members):5} of {len(by_log):3} logs: {within:.1f} % within one"
+            f" sigma by log, RMS error {error_rms:.3f} m under RMS sigma {sigma_rms:.3f} m"
         )
 
 
